@@ -1,0 +1,5 @@
+import sys
+
+from plas.cli import main
+
+sys.exit(main())

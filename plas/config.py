@@ -1,0 +1,115 @@
+"""Typed, validated configuration for every stage.
+
+Constants from the paper (Raine et al., "Point Label Aware Superpixels for Multi-species
+Segmentation of Underwater Imagery", IEEE RA-L 2022) live here with their source, so that a
+catalogue, the CLI and the flows all share one set of defaults.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class Strict(BaseModel):
+    """Base for config objects: unknown keys are an error (a typo must not pass silently)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class MemberConfig(Strict):
+    """One PLAS classifier: the two membership bandwidths and the conflict-loss weight."""
+
+    sigma_feature: float = Field(0.5534, gt=0, description="st: bandwidth of the feature term")
+    sigma_xy: float = Field(0.631, gt=0, description="sx: bandwidth of the position term")
+    conflict_weight: float = Field(1140.0, ge=0, description="lambda: weight of the conflict loss")
+
+
+# The paper's ensemble (Section IV, and the authors' propagate.py): (st, sx, lambda).
+PAPER_ENSEMBLE: tuple[MemberConfig, ...] = (
+    MemberConfig(sigma_feature=0.5539, sigma_xy=0.5597, conflict_weight=1500.0),
+    MemberConfig(sigma_feature=0.846, sigma_xy=0.5309, conflict_weight=1590.0),
+    MemberConfig(sigma_feature=0.553, sigma_xy=0.631, conflict_weight=1140.0),
+)
+
+
+class EngineConfig(Strict):
+    """Stage One settings shared by every ensemble member."""
+
+    feature_mode: Literal["ssn", "lab"] = Field(
+        "ssn", description="'ssn': CNN encoder over XYLab; 'lab': the paper's raw-LAB ablation"
+    )
+    lab_input: Literal["standardised", "plain"] = Field(
+        "standardised",
+        description="'standardised': Lab of the per-channel standardised image (the authors' "
+        "code); 'plain': Lab of the [0, 1] image",
+    )
+    feature_channels: int = Field(100, ge=6, description="C, total feature channels incl. XYLab")
+    weights: Path | None = Field(None, description="local encoder state dict; None = seeded random")
+    num_superpixels: int = Field(100, ge=1, description="K")
+    pixels_per_step: int = Field(3000, ge=1, description="pixels drawn per distortion-loss step")
+    learning_rate: float = Field(0.1, gt=0)
+    max_steps: int = Field(50, ge=1)
+    plateau_factor: float = Field(0.1, gt=0, lt=1)
+    plateau_patience: int = Field(1, ge=0)
+    min_learning_rate: float = Field(1e-4, gt=0)
+    stop_learning_rate: float = Field(1e-3, gt=0, description="stop once lr falls below this")
+    clamp_every: int = Field(10, ge=1, description="clamp centre x, y into the image every N steps")
+    min_segment_fraction: float = Field(
+        0.06, ge=0, lt=1, description="segments below this fraction of the mean area are merged"
+    )
+    fallback_class: int | None = Field(
+        None,
+        ge=0,
+        le=254,
+        description="class for superpixels without points; None = most similar labelled one",
+    )
+    max_side: int | None = Field(
+        None, ge=16, description="optimise on an image downscaled to this longest side"
+    )
+    precision: Literal["fp32", "bf16"] = Field(
+        "bf16", description="encoder precision; bf16 autocast where the device supports it"
+    )
+    seed: int = 0
+
+
+class PropagationConfig(Strict):
+    """What :func:`plas.propagate` needs: engine settings plus the ensemble members."""
+
+    engine: EngineConfig = EngineConfig()
+    ensemble: bool = True
+    members: tuple[MemberConfig, ...] = PAPER_ENSEMBLE
+    single: MemberConfig = MemberConfig()
+    tie_break: Literal["last_member", "lowest_class"] = Field(
+        "last_member",
+        description="three-way disagreement goes to the member configured last (the paper's "
+        "single-classifier setting), so a tie is never a silent lowest-index pick",
+    )
+
+    @model_validator(mode="after")
+    def _members_present(self) -> PropagationConfig:
+        if self.ensemble and not self.members:
+            raise ValueError("ensemble=True needs at least one member")
+        return self
+
+    @property
+    def active_members(self) -> tuple[MemberConfig, ...]:
+        return self.members if self.ensemble else (self.single,)
+
+
+class TrainConfig(Strict):
+    """Stage Two (DeepLabv3+) settings; the paper trains with Adam at 1e-3 for 500 epochs."""
+
+    encoder: Literal["resnet18", "resnet34", "resnet50", "resnet101"] = "resnet18"
+    encoder_weights: Path | None = Field(None, description="local encoder weights; None = random")
+    model_weights: Path | None = Field(None, description="local full-model weights to start from")
+    epochs: int = Field(500, ge=1)
+    batch_size: int = Field(4, ge=1)
+    crop_size: int = Field(256, ge=32)
+    learning_rate: float = Field(1e-3, gt=0)
+    early_stopping_patience: int | None = Field(None, ge=1)
+    num_workers: int = Field(0, ge=0)
+    seed: int = 0
+    device: str = "auto"

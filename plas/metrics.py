@@ -1,0 +1,76 @@
+"""Pooled confusion matrix and the paper's scores: PA, mPA and mIoU.
+
+Scores are computed over the classes present in the ground truth. A class that is present but
+never predicted correctly scores IoU 0 and stays in the mean: the authors' code dropped such
+classes, which inflates mIoU.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+IGNORE = 255
+
+
+def confusion_matrix(
+    pred: np.ndarray, gt: np.ndarray, num_classes: int, ignore: int = IGNORE
+) -> np.ndarray:
+    """Counts [C, C + 1]: rows = ground truth, columns = prediction, last column = no class.
+
+    Pixels whose ground truth is ``ignore`` are skipped. A prediction outside ``0..C-1`` (255,
+    "unlabelled") on a labelled pixel lands in the last column, so it counts as wrong instead of
+    vanishing from the scores. Sum matrices over images to pool them.
+    """
+    if pred.shape != gt.shape:
+        raise ValueError(f"prediction shape {pred.shape} differs from ground truth {gt.shape}")
+    gt_flat = gt.reshape(-1).astype(np.int64)
+    pred_flat = pred.reshape(-1).astype(np.int64)
+    labelled = gt_flat != ignore
+    gt_flat, pred_flat = gt_flat[labelled], pred_flat[labelled]
+    if gt_flat.size and gt_flat.max() >= num_classes:
+        raise ValueError(
+            f"ground truth holds class {int(gt_flat.max())}, but only {num_classes} classes exist"
+        )
+    pred_flat = np.where((pred_flat >= 0) & (pred_flat < num_classes), pred_flat, num_classes)
+    width = num_classes + 1
+    return np.bincount(gt_flat * width + pred_flat, minlength=num_classes * width).reshape(
+        num_classes, width
+    )
+
+
+@dataclass(frozen=True)
+class Scores:
+    """PA, mPA and mIoU as fractions in [0, 1], over the ``classes`` present in the ground truth."""
+
+    pa: float
+    mpa: float
+    miou: float
+    per_class_iou: dict[int, float]
+    classes: tuple[int, ...]
+
+    def as_percent(self) -> dict[str, float]:
+        return {"PA": 100 * self.pa, "mPA": 100 * self.mpa, "mIoU": 100 * self.miou}
+
+
+def scores(cm: np.ndarray) -> Scores:
+    """Scores from a (pooled) confusion matrix returned by :func:`confusion_matrix`."""
+    num_classes = cm.shape[0]
+    predicted = cm[:, :num_classes].astype(np.float64)  # [C, C], the "no class" column dropped
+    gt_total = cm.sum(axis=1).astype(np.float64)  # includes pixels predicted as no class
+    pred_total = predicted.sum(axis=0)
+    correct = np.diag(predicted)
+    present = np.flatnonzero(gt_total > 0)
+    if present.size == 0:
+        raise ValueError("the ground truth holds no labelled pixel: nothing to score")
+    union = gt_total + pred_total - correct
+    iou = correct[present] / union[present]
+    recall = correct[present] / gt_total[present]
+    return Scores(
+        pa=float(correct.sum() / gt_total.sum()),
+        mpa=float(recall.mean()),
+        miou=float(iou.mean()),
+        per_class_iou={int(c): float(v) for c, v in zip(present, iou, strict=True)},
+        classes=tuple(int(c) for c in present),
+    )

@@ -1,0 +1,49 @@
+"""Shared fixtures: where the real survey data lives, and an isolated Prefect home per run."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+# Prefect must never phone home or share state between test runs.
+os.environ.setdefault("PREFECT_HOME", tempfile.mkdtemp(prefix="plas-test-prefect-"))
+os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
+os.environ["DO_NOT_TRACK"] = "1"
+
+
+def shared_data_dir() -> Path:
+    """The read-only sample data beside the checkout (``../shared/data``), or $PLAS_SHARED_DATA."""
+    return Path(os.environ.get("PLAS_SHARED_DATA", REPO_ROOT.parent / "shared" / "data"))
+
+
+def _require(sub: str) -> Path:
+    path = shared_data_dir() / sub
+    if not path.is_dir():
+        pytest.skip(
+            f"sample data {path} is absent: this test needs the public survey data in "
+            "../shared/data (set PLAS_SHARED_DATA to point elsewhere)"
+        )
+    return path
+
+
+@pytest.fixture(scope="session")
+def eilat_dir() -> Path:
+    """EilatMixx: images/, labels/ (index PNG, 255 = ignore), legend.txt."""
+    return _require("eilatmixx")
+
+
+@pytest.fixture(scope="session")
+def moorea_dir() -> Path:
+    """Moorea CoralNet export: images/, all_annotations.csv, labelset.csv."""
+    return _require("moorea-coralnet")
+
+
+@pytest.fixture(scope="session")
+def suim_dir() -> Path:
+    """SUIM samples: images/ (JPEG), masks/ (RGB colour-coded BMP)."""
+    return _require("suim")
