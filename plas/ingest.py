@@ -1,0 +1,570 @@
+"""Ingest surveys named in the catalogue into the Parquet catalogues and the mask store.
+
+For each survey: stream its images out of the folder or archive (never unpacking it), identify
+each by the SHA-256 of its bytes, decode it once to prove it is whole, and record it; read its
+point labels (or draw them from its dense masks); import its dense masks into the mask store
+(kind ``ground_truth``) so evaluation finds them. Anything unusable becomes a quarantine row with
+its reason and the rest carries on. Re-ingesting adds nothing; a grown archive adds only the new
+images (with their points and masks). Points and masks are written before the image rows, so an
+interrupted run is simply repeated: an image counts as ingested only once its row exists.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import time
+from collections import Counter, deque
+from collections.abc import Iterable, Iterator, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import PurePosixPath
+
+import numpy as np
+import pandas as pd
+
+from plas.catalog import (
+    Catalog,
+    CatalogError,
+    MasksSource,
+    Survey,
+    effective_labelset,
+    index_remap,
+    label_map,
+    load_labelset,
+)
+from plas.images import ImageError, verify_image
+from plas.labels import IGNORE
+from plas.labels.coralnet import read_point_csv
+from plas.labels.labelset import LabelSet
+from plas.labels.masks import read_colour_mask, read_index_mask, sample_points
+from plas.labels.mlc import read_mlc_points
+from plas.labels.table import POINT_COLUMNS
+from plas.quarantine import Rejection
+from plas.store import parquet
+from plas.store.archive import ArchiveError, Member, iter_members
+from plas.store.masks import MaskStore
+
+MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".gif")
+
+
+@dataclass
+class IngestReport:
+    """What one survey's ingest did; ``rejections`` holds every refusal seen this run."""
+
+    survey: str
+    images_added: int = 0
+    images_skipped: int = 0
+    points_added: int = 0
+    points_excluded: int = 0
+    masks_added: int = 0
+    rejected: int = 0
+    newly_quarantined: int = 0
+    seconds: float = 0.0
+    bytes: int = 0
+    rejections: list[Rejection] = field(default_factory=list)
+
+    @property
+    def images_per_second(self) -> float:
+        return (self.images_added + self.images_skipped) / self.seconds if self.seconds else 0.0
+
+    @property
+    def megabytes_per_second(self) -> float:
+        return self.bytes / 1e6 / self.seconds if self.seconds else 0.0
+
+    def summary(self, max_examples: int = 5) -> str:
+        lines = [
+            f"survey {self.survey}: {self.images_added} images added, {self.images_skipped} "
+            f"already present, {self.points_added} points added"
+            + (f" ({self.points_excluded} excluded by label rules)" if self.points_excluded else "")
+            + f", {self.masks_added} dense masks, {self.rejected} rejected "
+            f"({self.newly_quarantined} new in quarantine); {self.seconds:.1f} s, "
+            f"{self.images_per_second:.1f} images/s, {self.megabytes_per_second:.1f} MB/s"
+        ]
+        if self.rejections:
+            kinds = Counter(_reason_kind(r.reason) for r in self.rejections)
+            lines.append(
+                "  rejected by reason: " + ", ".join(f"{k} x{n}" for k, n in kinds.most_common())
+            )
+            lines.extend(f"  {r}" for r in self.rejections[:max_examples])
+            if len(self.rejections) > max_examples:
+                lines.append(f"  ... {len(self.rejections) - max_examples} more (see quarantine)")
+        return "\n".join(lines)
+
+
+def _reason_kind(reason: str) -> str:
+    """A reason without its particulars (names, numbers), to count rejections by kind."""
+    general = re.sub(r"'[^']*'|\d[\d,.x]*", "_", reason.split("(")[0].split(":")[0])
+    return " ".join(general.split())
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def ensure_demo(survey: Survey) -> None:
+    """Write the built-in demo survey's files when they are not there yet."""
+    if survey.demo is None:
+        return
+    from plas.demo import demo_survey_exists, write_demo_survey
+
+    if not demo_survey_exists(survey.folder):
+        write_demo_survey(survey.folder, n_images=survey.demo.n_images, seed=survey.demo.seed)
+
+
+def _check_labelset(root: str, survey: Survey, labelset: LabelSet) -> None:
+    """A survey's classes may not change order under points and masks already stored."""
+    try:
+        stored = parquet.read_labelset(root, survey.id)
+    except KeyError:
+        return
+    if stored.codes != labelset.codes:
+        raise CatalogError(
+            f"survey {survey.id}: label set changed since the last ingest (stored "
+            f"{list(stored.codes)}, catalog now gives {list(labelset.codes)}); "
+            "ingest it under a new survey id or a fresh storage root"
+        )
+
+
+def _image_lookup(names_to_ids: Mapping[str, str]) -> dict[str, str]:
+    """Point files name images by file name, path, or stem (MLC): map each spelling to an id,
+    dropping spellings that two images share."""
+    lookup: dict[str, str] = {}
+    ambiguous: set[str] = set()
+    for name, image_id in names_to_ids.items():
+        lookup[name] = image_id
+    for name, image_id in names_to_ids.items():
+        for alias in {PurePosixPath(name).name, PurePosixPath(name).stem}:
+            if alias in names_to_ids:
+                continue
+            if alias in lookup and lookup[alias] != image_id:
+                ambiguous.add(alias)
+            lookup.setdefault(alias, image_id)
+    for alias in ambiguous:
+        lookup.pop(alias, None)
+    return lookup
+
+
+def decode_mask(
+    data: bytes,
+    masks: MasksSource,
+    original: LabelSet,
+    remap: np.ndarray,
+    *,
+    name: str,
+) -> np.ndarray:
+    """A dense mask file as effective class indices (uint8 [H, W], 255 = ignore).
+
+    Index masks: ``masks.ignore`` becomes 255; any other value outside the label set is an error.
+    Colour masks: matched to ``masks.palette`` (default the label set's colours)."""
+    if masks.format == "index_png":
+        raw = read_index_mask(data, name=name)
+        labelled = raw != masks.ignore
+        bad = np.unique(raw[labelled & (raw >= len(original))])
+        if bad.size:
+            raise ImageError(
+                name,
+                f"mask values {bad.tolist()} are not classes of the "
+                f"{len(original)}-class label set",
+            )
+        return np.where(labelled, remap[raw], IGNORE).astype(np.uint8)
+    palette = masks.palette or original.colours
+    raw = read_colour_mask(data, palette, threshold=masks.threshold, name=name)
+    return remap[raw]
+
+
+def _per_image_seed(seed: int, image_id: str) -> int:
+    return int(np.random.SeedSequence([seed, int(image_id[:16], 16)]).generate_state(1)[0])
+
+
+@dataclass
+class _NewImage:
+    image_id: str
+    name: str
+    uri: str
+    height: int
+    width: int
+    size: int
+    mask_uri: str | None = None
+
+
+def ingest_survey(catalog: Catalog, survey_id: str) -> IngestReport:
+    """Ingest one survey (idempotent); returns counts, timing and every rejection."""
+    started = time.perf_counter()
+    survey = catalog.survey(survey_id)
+    root = catalog.storage.root
+    report = IngestReport(survey=survey.id)
+    ensure_demo(survey)
+    original = load_labelset(survey)
+    labelset = effective_labelset(survey, original)
+    _check_labelset(root, survey, labelset)
+
+    existing = parquet.read_images(root, survey.id)
+    names_to_ids: dict[str, str] = dict(zip(existing["name"], existing["image_id"]))
+    sizes_by_id: dict[str, tuple[int, int]] = {
+        i: (int(h), int(w))
+        for i, h, w in zip(existing["image_id"], existing["height"], existing["width"])
+    }
+    ids_to_names = {i: n for n, i in names_to_ids.items()}
+    rejections: list[Rejection] = []
+    new_images, point_files = _scan_images(
+        catalog, survey, names_to_ids, ids_to_names, sizes_by_id, rejections, report
+    )
+
+    new_ids = {image.image_id for image in new_images}
+    points = pd.DataFrame(columns=[*POINT_COLUMNS, "image_id", "origin"])
+    if survey.masks is not None and new_images:
+        points = _import_masks(catalog, survey, original, labelset, new_images, rejections, report)
+    if survey.points is not None:
+        points = _read_points(
+            survey, labelset, names_to_ids, sizes_by_id, new_ids, point_files, rejections, report
+        )
+
+    if not points.empty:
+        points = points[points["image_id"].isin(new_ids)]
+        parquet.write_part(root, "points", survey.id, points)
+        report.points_added = len(points)
+    parquet.write_labelset(root, survey.id, labelset)
+    if new_images:
+        parquet.write_part(root, "images", survey.id, _images_frame(survey, new_images))
+    report.images_added = len(new_images)
+    if report.masks_added:
+        MaskStore(root).consolidate()
+    report.rejections = rejections
+    report.rejected = len(rejections)
+    report.newly_quarantined = parquet.append_quarantine(root, survey.id, rejections)
+    report.seconds = time.perf_counter() - started
+    return report
+
+
+def ingest_catalog(catalog: Catalog, survey_ids: Iterable[str] | None = None) -> list[IngestReport]:
+    """Ingest several surveys (all by default), one after the other."""
+    ids = list(survey_ids) if survey_ids is not None else [s.id for s in catalog.surveys]
+    return [ingest_survey(catalog, survey_id) for survey_id in ids]
+
+
+def _point_file_wanted(survey: Survey) -> tuple[str, ...]:
+    """Extra member suffixes to collect from the image source (points kept beside images)."""
+    points = survey.points
+    if points is None or points.path is not None:
+        return ()
+    return (".txt",) if points.format == "mlc" else (points.member.lower(),)  # type: ignore[union-attr]
+
+
+def _scan_images(
+    catalog: Catalog,
+    survey: Survey,
+    names_to_ids: dict[str, str],
+    ids_to_names: dict[str, str],
+    sizes_by_id: dict[str, tuple[int, int]],
+    rejections: list[Rejection],
+    report: IngestReport,
+) -> tuple[list[_NewImage], list[Member]]:
+    """Stream the image source; decode new images on a few threads (Pillow releases the GIL),
+    with a bounded window so memory stays flat however large the archive."""
+    limits = catalog.ingest
+    image_suffixes = tuple(s.lower() for s in limits.image_extensions)
+    extra = _point_file_wanted(survey)
+    point_files: list[Member] = []
+    new_images: list[_NewImage] = []
+    source = survey.images
+    threads = max(1, min(4, os.cpu_count() or 1))
+    pending: deque[tuple[Member, str, Future]] = deque()
+
+    def settle(item: Member, image_id: str, future: Future) -> None:
+        try:
+            height, width = future.result()
+        except ImageError as error:
+            rejections.append(Rejection(source, item.name, None, error.reason))
+            del names_to_ids[item.name], ids_to_names[image_id]
+            return
+        new_images.append(_NewImage(image_id, item.name, item.uri, height, width, len(item.data)))
+        sizes_by_id[image_id] = (height, width)
+
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        try:
+            members = iter_members(
+                source, max_bytes=limits.max_member_bytes, suffixes=image_suffixes + extra
+            )
+            for item in members:
+                if isinstance(item, Rejection):
+                    rejections.append(item)
+                    continue
+                if extra and item.name.lower().endswith(extra):
+                    point_files.append(item)
+                    continue
+                report.bytes += len(item.data)
+                image_id = sha256_hex(item.data)
+                if image_id in ids_to_names:
+                    if ids_to_names[image_id] == item.name:
+                        report.images_skipped += 1
+                    else:
+                        reason = f"duplicate image: same bytes as {ids_to_names[image_id]!r}"
+                        rejections.append(Rejection(source, item.name, None, reason))
+                    continue
+                if item.name in names_to_ids:
+                    reason = (
+                        "image name already ingested with different content "
+                        f"(stored id {names_to_ids[item.name][:12]}...)"
+                    )
+                    rejections.append(Rejection(source, item.name, None, reason))
+                    continue
+                names_to_ids[item.name] = image_id
+                ids_to_names[image_id] = item.name
+                future = pool.submit(
+                    verify_image, item.data, max_pixels=limits.max_pixels, name=item.name
+                )
+                pending.append((item, image_id, future))
+                while len(pending) > 2 * threads:
+                    settle(*pending.popleft())
+        except OSError as error:
+            reason = (
+                str(error) if isinstance(error, ArchiveError) else f"unreadable source ({error})"
+            )
+            rejections.append(Rejection(source, "", None, reason.removeprefix(f"{source}: ")))
+        while pending:
+            settle(*pending.popleft())
+    return new_images, point_files
+
+
+def _read_points(
+    survey: Survey,
+    labelset: LabelSet,
+    names_to_ids: Mapping[str, str],
+    sizes_by_id: Mapping[str, tuple[int, int]],
+    new_ids: set[str],
+    point_files: list[Member],
+    rejections: list[Rejection],
+    report: IngestReport,
+) -> pd.DataFrame:
+    config = survey.points
+    assert config is not None
+    lookup = _image_lookup(names_to_ids)
+    image_sizes = {alias: sizes_by_id[image_id] for alias, image_id in lookup.items()}
+    mapping = label_map(survey)
+    try:
+        if config.format == "mlc":
+            if config.path is not None:
+                files = [
+                    (m.name, m.data)
+                    for m in iter_members(config.path, suffixes=(".txt",))
+                    if isinstance(m, Member)
+                ]
+            else:
+                files = [(m.name, m.data) for m in point_files]
+            frame, rejected = read_mlc_points(
+                files, labelset, label_map=mapping, image_sizes=image_sizes
+            )
+        else:
+            if config.path is not None:
+                source, name = config.path, config.path
+            else:
+                found = [m for m in point_files if m.name.lower() == (config.member or "").lower()]
+                if not found:
+                    rejections.append(
+                        Rejection(
+                            survey.images,
+                            config.member or "",
+                            None,
+                            "point file not found in the image source",
+                        )
+                    )
+                    return pd.DataFrame()
+                source, name = found[0].data, found[0].uri
+            frame, rejected = read_point_csv(
+                source, labelset, label_map=mapping, image_sizes=image_sizes, name=name
+            )
+    except (OSError, ValueError) as error:
+        rejections.append(
+            Rejection(config.path or survey.images, config.member or "", None, str(error))
+        )
+        return pd.DataFrame()
+    rejections.extend(rejected)
+    frame["image_id"] = frame["image"].map(lookup)
+    frame["origin"] = "annotated"
+    if new_ids:
+        report.points_excluded = int(frame.attrs.get("excluded", 0))
+    return frame
+
+
+@dataclass(frozen=True)
+class _Target:
+    """An ingested image a mask file may belong to."""
+
+    image_id: str
+    name: str
+    height: int
+    width: int
+
+
+def _stem(name: str) -> str:
+    return PurePosixPath(name).with_suffix("").as_posix()
+
+
+def _matched_masks(
+    masks: MasksSource,
+    targets: Mapping[str, _Target],
+    original: LabelSet,
+    remap: np.ndarray,
+    max_bytes: int,
+    rejections: list[Rejection],
+    *,
+    reject_unmatched: bool,
+) -> Iterator[tuple[_Target, np.ndarray, Member]]:
+    """Stream the mask source; yield (image, decoded mask, member) for each mask file whose
+    stem names one of ``targets`` (stem -> image) and whose size matches it."""
+    try:
+        for item in iter_members(masks.path, max_bytes=max_bytes, suffixes=MASK_SUFFIXES):
+            if isinstance(item, Rejection):
+                rejections.append(item)
+                continue
+            target = targets.get(_stem(item.name))
+            if target is None:
+                if reject_unmatched:
+                    reason = "no ingested image with this name"
+                    rejections.append(Rejection(masks.path, item.name, None, reason))
+                continue
+            try:
+                mask = decode_mask(item.data, masks, original, remap, name=item.name)
+            except ImageError as error:
+                rejections.append(Rejection(masks.path, item.name, None, error.reason))
+                continue
+            if mask.shape != (target.height, target.width):
+                reason = (
+                    f"mask is {mask.shape[0]}x{mask.shape[1]} but image {target.name} is "
+                    f"{target.height}x{target.width}"
+                )
+                rejections.append(Rejection(masks.path, item.name, None, reason))
+                continue
+            yield target, mask, item
+    except OSError as error:
+        rejections.append(Rejection(masks.path, "", None, f"unreadable mask source ({error})"))
+
+
+def _mask_attrs(masks: MasksSource, labelset: LabelSet) -> dict:
+    return {
+        "method": "imported",
+        "parameters": {"format": masks.format, "source": masks.path},
+        "labelset": labelset,
+    }
+
+
+def _import_masks(
+    catalog: Catalog,
+    survey: Survey,
+    original: LabelSet,
+    labelset: LabelSet,
+    new_images: list[_NewImage],
+    rejections: list[Rejection],
+    report: IngestReport,
+) -> pd.DataFrame:
+    """Store the dense masks of new images as ground truth; sample points from them when asked."""
+    masks = survey.masks
+    assert masks is not None
+    store = MaskStore(catalog.storage.root)
+    by_id = {image.image_id: image for image in new_images}
+    targets = {_stem(i.name): _Target(i.image_id, i.name, i.height, i.width) for i in new_images}
+    sampled: list[pd.DataFrame] = []
+    matched = _matched_masks(
+        masks,
+        targets,
+        original,
+        index_remap(original, labelset, survey),
+        catalog.ingest.max_member_bytes,
+        rejections,
+        reject_unmatched=False,
+    )
+    found: set[str] = set()
+    attrs = _mask_attrs(masks, labelset)
+    for target, mask, item in matched:
+        store.write(survey.id, target.image_id, mask, None, attrs, kind="ground_truth")
+        by_id[target.image_id].mask_uri = item.uri
+        found.add(target.image_id)
+        report.masks_added += 1
+        if survey.sample_points is not None:
+            seed = _per_image_seed(survey.sample_points.seed, target.image_id)
+            drawn = sample_points(mask, survey.sample_points.n, seed)
+            sampled.append(
+                pd.DataFrame(
+                    {
+                        "image_id": target.image_id,
+                        "image": target.name,
+                        "row": drawn.rows,
+                        "column": drawn.cols,
+                        "label_code": [labelset.codes[c] for c in drawn.classes],
+                        "class_index": drawn.classes,
+                        "annotator": None,
+                        "date": None,
+                        "origin": "sampled",
+                    }
+                )
+            )
+    if survey.sample_points is not None:
+        for image in new_images:
+            if image.image_id not in found:
+                reason = "no usable dense mask to sample points from"
+                rejections.append(Rejection(survey.images, image.name, None, reason))
+    return pd.concat(sampled, ignore_index=True) if sampled else pd.DataFrame()
+
+
+def _images_frame(survey: Survey, images: list[_NewImage]) -> pd.DataFrame:
+    stamp = parquet.now()
+    return pd.DataFrame(
+        {
+            "image_id": [i.image_id for i in images],
+            "name": [i.name for i in images],
+            "uri": [i.uri for i in images],
+            "width": np.array([i.width for i in images], np.int32),
+            "height": np.array([i.height for i in images], np.int32),
+            "bytes": np.array([i.size for i in images], np.int64),
+            "source": survey.images,
+            "source_photo": [survey.source_photo_of(i.name) for i in images],
+            "site": survey.site,
+            "date": survey.date,
+            "depth_m": survey.depth_m,
+            "mask_uri": [i.mask_uri for i in images],
+            "ingested_at": stamp,
+        }
+    )
+
+
+def import_masks(
+    catalog: Catalog,
+    survey_id: str,
+    masks: MasksSource,
+    *,
+    kind: str = "ground_truth",
+) -> tuple[int, list[Rejection]]:
+    """Import existing dense masks (matched to the survey's ingested images by file stem) into
+    the mask store as ``kind``; returns how many were stored and what was refused."""
+    survey = catalog.survey(survey_id)
+    root = catalog.storage.root
+    images = parquet.read_images(root, survey.id)
+    if images.empty:
+        raise KeyError(f"survey {survey.id} has no ingested images; run `plas ingest` first")
+    original = load_labelset(survey)
+    labelset = parquet.read_labelset(root, survey.id)
+    targets = {
+        _stem(n): _Target(i, n, int(h), int(w))
+        for n, i, h, w in zip(images["name"], images["image_id"], images["height"], images["width"])
+    }
+    store = MaskStore(root)
+    rejections: list[Rejection] = []
+    matched = _matched_masks(
+        masks,
+        targets,
+        original,
+        index_remap(original, labelset, survey),
+        catalog.ingest.max_member_bytes,
+        rejections,
+        reject_unmatched=True,
+    )
+    stored = 0
+    for target, mask, _ in matched:
+        store.write(survey.id, target.image_id, mask, None, _mask_attrs(masks, labelset), kind=kind)
+        stored += 1
+    if stored:
+        store.consolidate()
+    parquet.append_quarantine(root, survey.id, rejections)
+    return stored, rejections

@@ -1,0 +1,365 @@
+"""The Zarr (v3) mask store: every dense mask and its ensemble agreement map, many writers at once.
+
+Layout (under ``<storage root>/masks.zarr``; a root that itself ends in ``.zarr`` is used as is)::
+
+    masks.zarr/                         root group, attrs: layout version
+      <kind>/                           "propagated" (Stage One), "predicted" (Stage Two),
+                                        "ground_truth" (imported dense masks)
+        <survey>/                       group, attrs: labelset {codes, names, colours}
+          <image_id>/                   group per image (SHA-256 of the image bytes), attrs:
+                                        complete, method, parameters, labelset, code_version,
+                                        written_at, height, width, plus the caller's own
+            mask        uint8 [y, x]    class index, 255 = unlabelled; one chunk = the whole image
+            agreement   uint8 [y, x]    members voting for the winning class (absent for masks
+                                        without an ensemble, e.g. imported ground truth)
+
+Why one group per image: surveys mix image sizes, and one image = one array = one chunk means
+one writer per chunk, the only pattern Zarr v3 makes safe for concurrent processes, with no
+shared array metadata to update. A crashed write is never read as whole: a write first marks the
+image group ``complete: false``, writes both arrays, and only then sets ``complete: true`` (the
+attribute file is replaced atomically); readers refuse groups that are not complete.
+
+Beside the Zarr store, a Parquet index (``<root>/catalog/mask_index/kind=<kind>/survey=<id>/``,
+one small file per write, compacted by :meth:`MaskStore.consolidate`) maps image id to its
+location, so DuckDB/pandas can find masks without listing the store.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import re
+import uuid
+import warnings
+from collections.abc import Mapping
+from pathlib import Path, PurePath
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.dataset as ds
+import pyarrow.fs as pafs
+import pyarrow.parquet as pq
+import zarr
+from zarr.errors import ContainsGroupError
+
+from plas.labels import IGNORE
+from plas.labels.labelset import LabelSet
+from plas.store.parquet import CATALOG_DIR, SCHEMA_VERSION, filesystem
+from plas.version import __version__
+
+LAYOUT_VERSION = "1"
+KINDS = ("propagated", "predicted", "ground_truth")
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+INDEX_SCHEMA = pa.schema(
+    [
+        pa.field("image_id", pa.string(), nullable=False),
+        pa.field("location", pa.string(), nullable=False),  # group path inside masks.zarr
+        pa.field("height", pa.int32(), nullable=False),
+        pa.field("width", pa.int32(), nullable=False),
+        pa.field("has_agreement", pa.bool_(), nullable=False),
+        pa.field("method", pa.string()),
+        pa.field("code_version", pa.string()),
+        pa.field("written_at", pa.timestamp("us", tz="UTC"), nullable=False),
+    ],
+    metadata={"plas.table": "mask_index", "plas.schema_version": SCHEMA_VERSION},
+)
+_INDEX_PARTITIONS = pa.schema([("kind", pa.string()), ("survey", pa.string())])
+
+
+def _check_name(what: str, value: str) -> str:
+    if not _NAME.match(value):
+        raise ValueError(f"{what} {value!r} is not a safe store name ({_NAME.pattern})")
+    return value
+
+
+def labelset_attrs(labelset: LabelSet) -> dict[str, list]:
+    return {
+        "codes": list(labelset.codes),
+        "names": list(labelset.names),
+        "colours": [list(c) for c in labelset.colours],
+    }
+
+
+def _jsonable(value: Any) -> Any:
+    """Attributes as JSON: pydantic models, label sets, paths and numpy scalars included."""
+    if isinstance(value, LabelSet):
+        return labelset_attrs(value)
+    if hasattr(value, "model_dump"):
+        return value.model_dump(mode="json")
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, PurePath):
+        return str(value)
+    if isinstance(value, dt.datetime | dt.date):
+        return value.isoformat()
+    json.dumps(value)  # raises TypeError naming the type when it cannot be stored
+    return value
+
+
+class MaskStore:
+    """Read and write masks by (kind, survey, image id). Cheap to pickle: workers reopen it."""
+
+    def __init__(self, root_uri: str | Path) -> None:
+        text = str(root_uri).rstrip("/")
+        if text.endswith(".zarr"):
+            self.zarr_uri = text
+            self.index_uri = text[: -len(".zarr")] + "_index"
+        else:
+            self.zarr_uri = f"{text}/masks.zarr"
+            self.index_uri = f"{text}/{CATALOG_DIR}/mask_index"
+        self.root_uri = text
+        self._group: zarr.Group | None = None
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_group": None}
+
+    def __repr__(self) -> str:
+        return f"MaskStore({self.root_uri!r})"
+
+    @property
+    def group(self) -> zarr.Group:
+        if self._group is None:
+            self._group = zarr.open_group(self.zarr_uri, mode="a", use_consolidated=False)
+            if self._group.attrs.get("plas_layout") != LAYOUT_VERSION:
+                self._group.update_attributes({"plas_layout": LAYOUT_VERSION})
+        return self._group
+
+    @staticmethod
+    def location(survey: str, image_id: str, kind: str = "propagated") -> str:
+        if kind not in KINDS:
+            raise ValueError(f"unknown mask kind {kind!r}; expected one of {KINDS}")
+        return f"{kind}/{_check_name('survey', survey)}/{_check_name('image id', image_id)}"
+
+    def write(
+        self,
+        survey: str,
+        image_id: str,
+        mask: np.ndarray,
+        agreement: np.ndarray | None,
+        attrs: Mapping[str, Any] | None = None,
+        *,
+        kind: str = "propagated",
+    ) -> str:
+        """Store ``mask`` (uint8 [H, W]) and ``agreement`` (uint8 [H, W] or None) for one image;
+        returns its location. Rewriting an image replaces it; one writer per image at a time."""
+        location = self.location(survey, image_id, kind)
+        mask = np.ascontiguousarray(mask)
+        if mask.ndim != 2 or mask.dtype != np.uint8:
+            raise ValueError(f"mask must be uint8 [H, W], got {mask.dtype} {mask.shape}")
+        if agreement is not None:
+            agreement = np.ascontiguousarray(agreement)
+            if agreement.shape != mask.shape or agreement.dtype != np.uint8:
+                raise ValueError(
+                    f"agreement must be uint8 {mask.shape}, got {agreement.dtype} {agreement.shape}"
+                )
+        user = dict(_jsonable(dict(attrs or {})))
+        written_at = dt.datetime.now(dt.UTC)
+        height, width = mask.shape
+        meta = {
+            **user,
+            "method": user.get("method", "unspecified"),
+            "parameters": user.get("parameters", {}),
+            "code_version": __version__,
+            "written_at": written_at.isoformat(),
+            "height": height,
+            "width": width,
+            "has_agreement": agreement is not None,
+        }
+        self._ensure_survey_group(kind, survey, user.get("labelset"))
+        image_group = self._require_group(location)
+        if image_group.attrs.get("complete") is not False:
+            image_group.update_attributes({"complete": False})
+        arrays = {"mask": (mask, IGNORE)}
+        if agreement is not None:
+            arrays["agreement"] = (agreement, 0)
+        elif "agreement" in image_group:
+            del image_group["agreement"]
+        for name, (data, fill) in arrays.items():
+            array = image_group.create_array(
+                name,
+                shape=data.shape,
+                dtype="uint8",
+                chunks=data.shape,
+                fill_value=fill,
+                dimension_names=("y", "x"),
+                overwrite=True,
+            )
+            array[...] = data
+        image_group.attrs.put({**meta, "complete": True})
+        self._write_index_row(kind, survey, image_id, location, meta, written_at)
+        return location
+
+    def _require_group(self, path: str) -> zarr.Group:
+        """Open or create a group; another process creating it at the same moment is fine."""
+        for _ in range(5):
+            try:
+                return self.group.require_group(path)
+            except ContainsGroupError:
+                continue
+        return self.group[path]  # type: ignore[return-value]
+
+    def _ensure_survey_group(self, kind: str, survey: str, labelset: Any) -> None:
+        group = self._require_group(f"{kind}/{survey}")
+        if labelset is not None and group.attrs.get("labelset") != labelset:
+            group.update_attributes({"labelset": labelset})
+
+    def _write_index_row(
+        self, kind: str, survey: str, image_id: str, location: str, meta: dict, written_at
+    ) -> None:
+        row = pa.table(
+            {
+                "image_id": [image_id],
+                "location": [location],
+                "height": [meta["height"]],
+                "width": [meta["width"]],
+                "has_agreement": [meta["has_agreement"]],
+                "method": [str(meta["method"])],
+                "code_version": [__version__],
+                "written_at": [written_at],
+            },
+            schema=INDEX_SCHEMA,
+        )
+        fs, base = filesystem(self.index_uri)
+        folder = f"{base}/kind={kind}/survey={survey}"
+        fs.create_dir(folder, recursive=True)
+        token = uuid.uuid4().hex
+        temporary = f"{folder}/.tmp-{token}.parquet"
+        pq.write_table(row, temporary, filesystem=fs)
+        fs.move(temporary, f"{folder}/{image_id}-{token}.parquet")
+
+    def _image_group(self, survey: str, image_id: str, kind: str) -> zarr.Group | None:
+        location = self.location(survey, image_id, kind)
+        try:
+            node = self.group[location]
+        except KeyError:
+            return None
+        if not isinstance(node, zarr.Group) or node.attrs.get("complete") is not True:
+            return None
+        return node
+
+    def has(self, survey: str, image_id: str, *, kind: str = "propagated") -> bool:
+        """True only for a completely written mask."""
+        return self._image_group(survey, image_id, kind) is not None
+
+    def read(
+        self, survey: str, image_id: str, *, kind: str = "propagated"
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """(mask uint8 [H, W], agreement uint8 [H, W] or None); KeyError when not complete."""
+        group = self._image_group(survey, image_id, kind)
+        if group is None:
+            raise KeyError(
+                f"no complete {kind} mask for image {image_id} of survey {survey} "
+                f"in {self.zarr_uri}"
+            )
+        mask = np.asarray(group["mask"][...])
+        agreement = np.asarray(group["agreement"][...]) if "agreement" in group else None
+        return mask, agreement
+
+    def attrs(self, survey: str, image_id: str, *, kind: str = "propagated") -> dict[str, Any]:
+        group = self._image_group(survey, image_id, kind)
+        if group is None:
+            raise KeyError(f"no complete {kind} mask for image {image_id} of survey {survey}")
+        return dict(group.attrs)
+
+    def index(self, *, kind: str | None = None, survey: str | None = None) -> pd.DataFrame:
+        """``image_id, location, height, width, has_agreement, method, code_version,
+        written_at, kind, survey``: the latest write of every mask."""
+        fs, base = filesystem(self.index_uri)
+        full = INDEX_SCHEMA.append(pa.field("kind", pa.string())).append(
+            pa.field("survey", pa.string())
+        )
+        if fs.get_file_info(base).type != pafs.FileType.Directory:
+            return full.empty_table().to_pandas()
+        dataset = ds.dataset(
+            base,
+            schema=full,
+            format="parquet",
+            filesystem=fs,
+            partitioning=ds.partitioning(_INDEX_PARTITIONS, flavor="hive"),
+        )
+        where = None
+        for field, value in (("kind", kind), ("survey", survey)):
+            if value is not None:
+                term = ds.field(field) == value
+                where = term if where is None else where & term
+        frame = dataset.to_table(filter=where).to_pandas()
+        frame = frame.sort_values("written_at").drop_duplicates(
+            ["kind", "survey", "image_id"], keep="last"
+        )
+        return frame.sort_values(["kind", "survey", "image_id"]).reset_index(drop=True)
+
+    def consolidate(self) -> None:
+        """End of a run: consolidate the Zarr metadata (fast opens for xarray and friends) and
+        compact the per-write index files into one file per kind and survey."""
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # consolidated metadata is not yet in the v3 spec
+            zarr.consolidate_metadata(self.zarr_uri)
+        fs, base = filesystem(self.index_uri)
+        if fs.get_file_info(base).type != pafs.FileType.Directory:
+            return
+        for kind_dir in fs.get_file_info(pafs.FileSelector(base)):
+            if kind_dir.type != pafs.FileType.Directory:
+                continue
+            for survey_dir in fs.get_file_info(pafs.FileSelector(kind_dir.path)):
+                if survey_dir.type == pafs.FileType.Directory:
+                    self._compact(fs, survey_dir.path)
+
+    @staticmethod
+    def _compact(fs: pafs.FileSystem, folder: str) -> None:
+        parts = [
+            f.path
+            for f in fs.get_file_info(pafs.FileSelector(folder))
+            if f.type == pafs.FileType.File and not f.base_name.startswith((".", "_"))
+        ]
+        if len(parts) <= 1:
+            return
+        table = ds.dataset(parts, schema=INDEX_SCHEMA, format="parquet", filesystem=fs).to_table()
+        frame = table.to_pandas().sort_values("written_at")
+        frame = frame.drop_duplicates("image_id", keep="last")
+        compacted = pa.Table.from_pandas(frame, schema=INDEX_SCHEMA, preserve_index=False)
+        token = uuid.uuid4().hex
+        temporary = f"{folder}/.tmp-{token}.parquet"
+        pq.write_table(compacted, temporary, filesystem=fs)
+        fs.move(temporary, f"{folder}/compacted-{token}.parquet")
+        for path in parts:
+            fs.delete_file(path)
+
+
+def export_masks(
+    root: str | Path, survey: str, out_dir: str | Path, *, kind: str = "propagated"
+) -> int:
+    """Write every complete ``kind`` mask of ``survey`` as ``out/index/<stem>.png`` (class
+    indices, 255 = unlabelled: for TagLab, CVAT or scripts) and ``out/colour/<stem>.png`` (the
+    label set's colours: for a person); agreement maps go to ``out/agreement/``.
+    Returns how many were written."""
+    from plas.images import write_png
+    from plas.labels.masks import colour_mask
+    from plas.store.parquet import read_images, read_labelset
+
+    store = MaskStore(root)
+    labelset = read_labelset(root, survey)
+    images = read_images(root, survey)
+    stems = {i: PurePath(n).stem for i, n in zip(images["image_id"], images["name"])}
+    repeated = {s for s in stems.values() if list(stems.values()).count(s) > 1}
+    out = Path(out_dir)
+    written = 0
+    for image_id in store.index(kind=kind, survey=survey)["image_id"]:
+        if not store.has(survey, image_id, kind=kind):
+            continue
+        mask, agreement = store.read(survey, image_id, kind=kind)
+        stem = stems.get(image_id, image_id)
+        if stem in repeated:
+            stem = f"{stem}-{image_id[:12]}"
+        write_png(out / "index" / f"{stem}.png", mask)
+        write_png(out / "colour" / f"{stem}.png", colour_mask(mask, labelset))
+        if agreement is not None:
+            write_png(out / "agreement" / f"{stem}.png", agreement)
+        written += 1
+    return written

@@ -1,0 +1,196 @@
+"""Zarr mask store and Parquet catalogues: layout, attributes, concurrency and crash safety."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+import zarr
+from distributed import Client, LocalCluster
+from PIL import Image
+
+from plas.config import PropagationConfig
+from plas.labels.labelset import LabelSet
+from plas.store import parquet
+from plas.store.masks import MaskStore, export_masks
+from plas.version import __version__
+
+LABELS = LabelSet.from_codes(["Sand", "Porit", "CCA"])
+
+
+def random_mask(seed: int, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    mask = rng.integers(0, 3, shape, dtype=np.uint8)
+    mask[rng.random(shape) < 0.05] = 255
+    return mask, rng.integers(1, 4, shape, dtype=np.uint8)
+
+
+def image_id(seed: int) -> str:
+    return f"{seed:064x}"
+
+
+def test_write_read_layout_and_attributes(tmp_path):
+    store = MaskStore(tmp_path)
+    mask, agreement = random_mask(0, (30, 50))
+    attrs = {"method": "plas-ensemble", "parameters": PropagationConfig(), "labelset": LABELS}
+    location = store.write("reef", image_id(0), mask, agreement, attrs)
+    assert location == f"propagated/reef/{image_id(0)}"
+    got_mask, got_agreement = store.read("reef", image_id(0))
+    assert np.array_equal(got_mask, mask) and np.array_equal(got_agreement, agreement)
+    assert store.has("reef", image_id(0)) and not store.has("reef", image_id(0), kind="predicted")
+
+    group = zarr.open_group(str(tmp_path / "masks.zarr"), mode="r")
+    node = group[location]
+    assert node.attrs["complete"] is True
+    assert node.attrs["code_version"] == __version__
+    assert node.attrs["labelset"]["codes"] == ["Sand", "Porit", "CCA"]
+    assert node.attrs["parameters"]["engine"]["num_superpixels"] == 100
+    assert node.attrs["method"] == "plas-ensemble" and "written_at" in node.attrs
+    array = node["mask"]
+    assert array.metadata.dimension_names == ("y", "x")
+    assert array.chunks == (30, 50)  # one image = one chunk
+    assert group["propagated/reef"].attrs["labelset"]["names"] == list(LABELS.names)
+
+    index = store.index()
+    assert index[["image_id", "location", "height", "width", "kind", "survey"]].values.tolist() == [
+        [image_id(0), location, 30, 50, "propagated", "reef"]
+    ]
+    store.write("reef", image_id(0), mask, agreement, attrs)  # idempotent
+    assert len(store.index()) == 1
+    with pytest.raises(KeyError, match="no complete"):
+        store.read("reef", image_id(9))
+    with pytest.raises(ValueError, match="safe store name"):
+        store.write("../x", image_id(0), mask, agreement, {})
+
+
+def test_half_written_mask_is_never_read(tmp_path):
+    store = MaskStore(tmp_path)
+    mask, agreement = random_mask(1, (8, 8))
+    store.write("reef", image_id(1), mask, agreement, {})
+    group = zarr.open_group(str(tmp_path / "masks.zarr"), mode="a")[
+        f"propagated/reef/{image_id(1)}"
+    ]
+    group.update_attributes({"complete": False})  # what a crash between the two steps leaves
+    assert not store.has("reef", image_id(1))
+    with pytest.raises(KeyError):
+        store.read("reef", image_id(1))
+    store.write("reef", image_id(1), mask, agreement, {})  # a retry repairs it
+    assert store.has("reef", image_id(1))
+
+
+def _write_one(root: str, seed: int) -> str:
+    mask, agreement = random_mask(seed, (40 + seed % 5 * 7, 60 + seed % 3 * 11))
+    return MaskStore(root).write(
+        "reef", image_id(seed), mask, agreement, {"method": "test", "labelset": LABELS}
+    )
+
+
+def test_many_worker_processes_write_at_once(tmp_path):
+    root = str(tmp_path)
+    seeds = list(range(24))
+    with (
+        LocalCluster(
+            n_workers=2, processes=True, threads_per_worker=1, dashboard_address=":0"
+        ) as cluster,
+        Client(cluster) as client,
+    ):
+        locations = client.gather(client.map(_write_one, [root] * len(seeds), seeds))
+        pids = set(client.run(lambda: __import__("os").getpid()).values())
+    assert len(set(locations)) == 24 and len(pids) == 2
+    store = MaskStore(root)
+    store.consolidate()
+    for seed in seeds:
+        expected_mask, expected_agreement = random_mask(
+            seed, (40 + seed % 5 * 7, 60 + seed % 3 * 11)
+        )
+        mask, agreement = store.read("reef", image_id(seed))
+        assert np.array_equal(mask, expected_mask) and np.array_equal(agreement, expected_agreement)
+    index = store.index(survey="reef")
+    assert sorted(index["image_id"]) == [image_id(s) for s in seeds]
+    files = list(
+        (tmp_path / "catalog" / "mask_index" / "kind=propagated" / "survey=reef").iterdir()
+    )
+    assert len(files) == 1  # compacted
+    consolidated = json.loads((tmp_path / "masks.zarr" / "zarr.json").read_text())
+    assert "consolidated_metadata" in consolidated
+    reopened = zarr.open_consolidated(str(tmp_path / "masks.zarr"), mode="r")
+    assert reopened[f"propagated/reef/{image_id(3)}/mask"].shape == (61, 60)
+
+
+def test_export_and_import_round_trip(tmp_path, suim_dir):
+    import yaml
+
+    from plas.catalog import MasksSource, load_catalog
+    from plas.ingest import import_masks, ingest_survey
+
+    palette = [[0, 0, 0], [0, 0, 255], [0, 255, 0], [0, 255, 255],
+               [255, 0, 0], [255, 0, 255], [255, 255, 0], [255, 255, 255]]  # fmt: skip
+    labels = ["BW", "HD", "PF", "WR", "RO", "RI", "FV", "SR"]
+    survey = {
+        "id": "suim",
+        "images": str(suim_dir / "images"),
+        "labelset": {
+            "format": "list",
+            "labels": [{"code": c, "colour": p} for c, p in zip(labels, palette)],
+        },
+    }
+    path = tmp_path / "catalog.yaml"
+    path.write_text(
+        yaml.safe_dump({"storage": {"root": str(tmp_path / "var")}, "surveys": [survey]})
+    )
+    catalog = load_catalog(path)
+    ingest_survey(catalog, "suim")
+    stored, rejected = import_masks(
+        catalog,
+        "suim",
+        MasksSource(format="colour", path=str(suim_dir / "masks")),
+        kind="propagated",
+    )
+    assert (stored, rejected) == (8, [])
+    out = tmp_path / "export"
+    assert export_masks(catalog.storage.root, "suim", out) == 8
+    index_png = np.asarray(Image.open(out / "index" / "d_r_47_.png"))
+    colour_png = np.asarray(Image.open(out / "colour" / "d_r_47_.png"))
+    assert index_png.shape == (448, 480) and colour_png.shape == (448, 480, 3)
+    assert np.array_equal(colour_png, np.asarray(palette, np.uint8)[index_png])
+    from plas.cli import main as plas_main
+
+    command = ["import-masks", str(path), "--survey", "suim", "--masks", str(out / "index")]
+    assert plas_main([*command, "--format", "index_png", "--kind", "ground_truth"]) == 0
+    cli_out = tmp_path / "cli-export"
+    command = ["export-masks", str(path), "--survey", "suim", "--kind", "ground_truth"]
+    assert plas_main([*command, "--out", str(cli_out)]) == 0
+    assert len(list((cli_out / "colour").glob("*.png"))) == 8
+    images = parquet.read_images(catalog.storage.root, "suim")
+    store = MaskStore(catalog.storage.root)
+    one = images[images["name"] == "d_r_47_.jpg"]["image_id"].iloc[0]
+    assert np.array_equal(store.read("suim", one, kind="ground_truth")[0], index_png)
+
+
+def test_parquet_schema_version_and_dictionary_codes(tmp_path):
+    frame = pd.DataFrame(
+        {
+            "image_id": ["a", "a"],
+            "row": [1, 2],
+            "column": [3, 4],
+            "label_code": ["Porit", "CCA"],
+            "class_index": [1, 2],
+            "annotator": [None, "x"],
+            "date": [None, None],
+            "origin": ["annotated", "annotated"],
+        }
+    )
+    written = parquet.write_part(tmp_path, "points", "reef", frame)
+    assert "/catalog/points/survey=reef/part-" in written
+    schema = pq.read_schema(written)
+    assert schema.metadata[b"plas.schema_version"] == parquet.SCHEMA_VERSION.encode()
+    assert str(schema.field("label_code").type).startswith("dictionary")
+    back = parquet.read_points(tmp_path)
+    assert back["survey"].tolist() == ["reef", "reef"]
+    assert back["annotator"].tolist() == [None, "x"]
+    assert parquet.read_points(tmp_path, "other").empty
+    assert not list(Path(tmp_path).rglob(".tmp-*"))
