@@ -1,0 +1,216 @@
+"""``plas.propagate``: sparse point labels -> dense masks, for one image or many.
+
+Images of equal size are batched (encoder, losses and assignment carry a batch dimension);
+different sizes form separate batches. Each image's random draws come from its own generator
+seeded with ``config.engine.seed``, so a result is the same alone or in any batch.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections import defaultdict
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from plas.config import PropagationConfig
+from plas.engine.assign import assign_pixels, connected_segments
+from plas.engine.ensemble import vote
+from plas.engine.features import (
+    FullResolutionFeatures,
+    InferenceEncoder,
+    build_encoder,
+    encode,
+    inference_encoder,
+    pixel_xy,
+)
+from plas.engine.grid import grid_for
+from plas.engine.propagate import segment_classes
+from plas.engine.result import UNLABELLED, PropagationResult
+from plas.engine.superpixels import PointFeatures, optimise_centres
+from plas.labels.points import Points
+
+MAX_CLASS = UNLABELLED - 1
+
+
+def propagate(
+    images: np.ndarray | Sequence[np.ndarray],
+    points: Points | Sequence[Points],
+    config: PropagationConfig = PropagationConfig(),
+    *,
+    device: str | torch.device = "cpu",
+    encoder: nn.Module | None = None,
+    batch_size: int = 4,
+) -> PropagationResult | list[PropagationResult]:
+    """Dense masks from point labels: one uint8 [H, W, 3] image and its ``Points`` give one
+    result; sequences (sizes may differ) give a list in the same order.
+
+    ``encoder`` lets a worker build the encoder once (:func:`build_encoder`) for many calls.
+    Raises ValueError naming the image and point for malformed input.
+    """
+    single = isinstance(images, np.ndarray)
+    image_list = [images] if single else list(images)
+    point_list = [points] if single else list(points)
+    if len(image_list) != len(point_list):
+        raise ValueError(
+            f"got {len(image_list)} images but {len(point_list)} point sets: one per image expected"
+        )
+    for index, (image, image_points) in enumerate(zip(image_list, point_list, strict=True)):
+        _validate(index, image, image_points)
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    device = torch.device(device)
+    if encoder is None:
+        encoder = build_encoder(config.engine, device)
+    fast = inference_encoder(encoder, config.engine.precision, device)
+
+    by_size: dict[tuple[int, int], list[int]] = defaultdict(list)
+    for index, image in enumerate(image_list):
+        by_size[image.shape[:2]].append(index)
+    results: list[PropagationResult | None] = [None] * len(image_list)
+    with _fast_math(device):
+        for indices in by_size.values():
+            for start in range(0, len(indices), batch_size):
+                batch = indices[start : start + batch_size]
+                outputs = _propagate_batch(
+                    [image_list[i] for i in batch],
+                    [point_list[i] for i in batch],
+                    config,
+                    fast,
+                    device,
+                )
+                for i, output in zip(batch, outputs, strict=True):
+                    results[i] = output
+    return results[0] if single else results  # type: ignore[return-value]
+
+
+def _validate(index: int, image: object, points: object) -> None:
+    where = f"image {index}"
+    if not (
+        isinstance(image, np.ndarray)
+        and image.dtype == np.uint8
+        and image.ndim == 3
+        and image.shape[2] == 3
+    ):
+        described = (
+            f"{image.dtype} array of shape {image.shape}"
+            if isinstance(image, np.ndarray)
+            else type(image).__name__
+        )
+        raise ValueError(f"{where}: expected a uint8 array of shape [H, W, 3], got {described}")
+    if not isinstance(points, Points):
+        kind = type(points).__name__
+        raise ValueError(f"{where}: expected plas.labels.points.Points, got {kind}")
+    height, width = image.shape[:2]
+    for name, values, limit in (
+        ("row", points.rows, height - 1),
+        ("column", points.cols, width - 1),
+        ("class", points.classes, MAX_CLASS),
+    ):
+        bad = np.flatnonzero((values < 0) | (values > limit))
+        if bad.size:
+            i = int(bad[0])
+            raise ValueError(
+                f"{where}, point {i}: {name} {int(values[i])} is out of range, expected 0..{limit}"
+                + (" (255 means unlabelled and is not a class)" if name == "class" else "")
+            )
+
+
+@contextlib.contextmanager
+def _fast_math(device: torch.device):
+    """TF32 matmuls and convolutions on CUDA (restored afterwards); nothing changes on CPU."""
+    if device.type != "cuda":
+        yield
+        return
+    previous = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
+    try:
+        yield
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = previous
+
+
+def _processing_size(height: int, width: int, max_side: int | None) -> tuple[int, int]:
+    if max_side is None or max(height, width) <= max_side:
+        return height, width
+    scale = max_side / max(height, width)
+    return max(1, round(height * scale)), max(1, round(width * scale))
+
+
+def _propagate_batch(
+    images: list[np.ndarray],
+    points: list[Points],
+    config: PropagationConfig,
+    encoder: InferenceEncoder,
+    device: torch.device,
+) -> list[PropagationResult]:
+    engine = config.engine
+    members = config.active_members
+    height, width = images[0].shape[:2]
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(phase: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[phase] = timings.get(phase, 0.0) + (now - clock) / len(images)
+        clock = now
+
+    pixels = torch.from_numpy(np.stack(images)).to(device)  # [B, H, W, 3] uint8
+    proc_height, proc_width = _processing_size(height, width, engine.max_side)
+    if (proc_height, proc_width) != (height, width):
+        pixels = F.interpolate(
+            pixels.permute(0, 3, 1, 2).float(),
+            size=(proc_height, proc_width),
+            mode="bilinear",
+            antialias=True,
+        ).permute(0, 2, 3, 1)  # float 0..255; the features take it like uint8
+    grid = grid_for(proc_height, proc_width, engine.num_superpixels)
+    features = encode(pixels, grid, encoder, engine)  # [B, n, C_T]
+    xy = pixel_xy(grid, device)  # [n, 2]
+    lap("features")
+
+    point_index, point_classes = [], []
+    for image_points in points:
+        rows = np.minimum((image_points.rows + 0.5) * proc_height / height, proc_height - 1)
+        cols = np.minimum((image_points.cols + 0.5) * proc_width / width, proc_width - 1)
+        flat = rows.astype(np.int64) * proc_width + cols.astype(np.int64)
+        point_index.append(torch.from_numpy(flat).to(device))
+        point_classes.append(torch.from_numpy(image_points.classes.astype(np.int64)).to(device))
+    point_features = PointFeatures.gather(xy, features, point_index, point_classes)
+    seeds = [engine.seed] * len(images)
+    centres = optimise_centres(xy, features, point_features, grid, members, engine, seeds)
+    lap("superpixels")
+
+    sigma_xy = torch.tensor([m.sigma_xy for m in members], device=device)
+    sigma_t = torch.tensor([m.sigma_feature for m in members], device=device)
+    min_size = int(engine.min_segment_fraction * height * width / grid.num_cells)
+    results = []
+    for b, image_points in enumerate(points):
+        source = FullResolutionFeatures(features[b], grid, height, width)
+        labels = assign_pixels(source, centres[b], sigma_xy, sigma_t).cpu().numpy()  # [M, N]
+        flat_points = image_points.rows.astype(np.int64) * width + image_points.cols
+        segments = np.stack(
+            [connected_segments(m.reshape(height, width), flat_points, min_size) for m in labels]
+        )  # [M, H, W]
+        lap("assign")
+        fallback = engine.fallback_class
+        masks = np.stack(
+            [
+                segment_classes(m, flat_points, image_points.classes, source, fallback)[m]
+                for m in segments
+            ]
+        )  # [M, H, W]
+        lap("propagate")
+        mask, agreement = vote(masks, config.tie_break)
+        if len(image_points) == 0:
+            agreement[:] = 0
+        lap("vote")
+        results.append(PropagationResult(mask, agreement, segments, timings))
+    for result in results:
+        result.timings = dict(timings, total=sum(timings.values()))
+    return results

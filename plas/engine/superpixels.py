@@ -1,0 +1,292 @@
+"""Superpixel centres optimised against the distortion and conflict losses (paper Sec. III).
+
+All ensemble members of all images in a batch are independent problems, optimised together as
+one ``[B * M, K, D]`` tensor (D = 2 + C_T: X, Y, then the features T). Adam and
+ReduceLROnPlateau are written out per problem, because each member keeps its own learning rate
+and stops on its own; a stopped problem drops out of the computation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from plas.config import EngineConfig, MemberConfig
+from plas.engine.grid import Grid
+
+ADAM_BETAS = (0.9, 0.999)  # torch.optim.Adam defaults, as the authors use
+ADAM_EPS = 1e-8
+PLATEAU_THRESHOLD = 1e-4  # ReduceLROnPlateau defaults: relative threshold, mode "min"
+PLATEAU_EPS = 1e-8
+LOGIT_RANGE = 30.0  # see floored_softmax
+
+
+@dataclass(frozen=True)
+class PointFeatures:
+    """The labelled pixels of every image of a batch, padded to the most points of any image.
+
+    ``xy [B, Q, 2]``, ``features [B, Q, C_T]``, ``conflicts [B, Q, Q]`` (1 where both are real
+    points of different classes), ``counts [B]`` (real points per image).
+    """
+
+    xy: torch.Tensor
+    features: torch.Tensor
+    conflicts: torch.Tensor
+    counts: torch.Tensor
+
+    @classmethod
+    def gather(
+        cls,
+        xy: torch.Tensor,
+        features: torch.Tensor,
+        pixel_index: list[torch.Tensor],
+        classes: list[torch.Tensor],
+    ) -> PointFeatures:
+        """From pixel-major ``xy [N, 2]``, ``features [B, N, C_T]`` and per image the flat pixel
+        index and class of each point (same device)."""
+        batch, _, channels = features.shape
+        most = max([len(index) for index in pixel_index] + [1])
+        device = features.device
+        point_xy = torch.zeros(batch, most, 2, device=device)
+        point_features = torch.zeros(batch, most, channels, device=device)
+        conflicts = torch.zeros(batch, most, most, device=device)
+        for b, (index, cls_b) in enumerate(zip(pixel_index, classes, strict=True)):
+            q = len(index)
+            point_xy[b, :q] = xy[index]
+            point_features[b, :q] = features[b, index]
+            conflicts[b, :q, :q] = (cls_b[:, None] != cls_b[None, :]).float()
+        counts = torch.tensor([len(index) for index in pixel_index], device=device)
+        return cls(point_xy, point_features, conflicts, counts)
+
+
+def initial_centres(xy: torch.Tensor, features: torch.Tensor, grid: Grid) -> torch.Tensor:
+    """Mean [X, Y, T] of each grid cell: float [B, K, 2 + C_T] from ``xy [N, 2]`` and
+    ``features [B, N, C_T]``."""
+    batch = features.shape[0]
+    cells = grid.cell_of_pixels(features.device)  # [N]
+    count = torch.bincount(cells, minlength=grid.num_cells).float()[:, None]  # [K, 1]
+    xy_sum = torch.zeros(grid.num_cells, 2, device=xy.device).index_add_(0, cells, xy)
+    feature_sum = torch.zeros(
+        batch, grid.num_cells, features.shape[2], device=features.device
+    ).index_add_(1, cells, features)
+    return torch.cat((xy_sum.expand(batch, -1, -1), feature_sum), dim=2) / count
+
+
+def feature_scale(
+    centres: torch.Tensor, sigma_xy: torch.Tensor, sigma_t: torch.Tensor
+) -> torch.Tensor:
+    """1 / sigma^2 per feature column, [A, 1, D]: sx for X, Y and st for T."""
+    inv_xy = (1 / sigma_xy.square())[:, None, None]
+    inv_t = (1 / sigma_t.square())[:, None, None]
+    columns = torch.arange(centres.shape[2], device=centres.device)
+    return torch.where(columns < 2, inv_xy, inv_t)
+
+
+def membership_logits(
+    features: torch.Tensor, centres: torch.Tensor, scale: torch.Tensor
+) -> torch.Tensor:
+    """-|X_p - X_i|^2 / (2 sx^2) - |T_p - T_i|^2 / (2 st^2) up to a constant per pixel, [A, P, K].
+
+    The dropped |X_p|^2, |T_p|^2 terms cancel in the softmax and the argmax, leaving a linear
+    function of the pixel: one GEMM. ``features [A, P, D]`` (D = 2 + C_T, X and Y first),
+    ``centres [A, K, D]``, ``scale [A, 1, D]`` from :func:`feature_scale`.
+    """
+    bias = -0.5 * (centres.square() * scale).sum(-1)  # [A, K]
+    return torch.baddbmm(bias[:, None, :], features, (centres * scale).transpose(1, 2))
+
+
+def floored_softmax(logits: torch.Tensor) -> torch.Tensor:
+    """Softmax over the last axis, with logits more than ``LOGIT_RANGE`` below a row's best
+    raised to that floor: mu changes by < 1e-11, but no subnormal floats (also of products
+    mu_a mu_b) reach the GEMMs, where the CPU runs them ~20x slower."""
+    floor = logits.amax(dim=-1, keepdim=True) - LOGIT_RANGE
+    return torch.softmax(torch.maximum(logits, floor), dim=-1)
+
+
+def loss_and_gradient(
+    features: torch.Tensor,
+    point_features: torch.Tensor,
+    conflicts: torch.Tensor,
+    counts: torch.Tensor,
+    centres: torch.Tensor,
+    sigma_xy: torch.Tensor,
+    sigma_t: torch.Tensor,
+    weight: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Distortion + lambda * conflict per problem, and its gradient with respect to the centres.
+
+    Distortion: mean over the P drawn pixels and K centres of |F_p - S_i|^2 mu_pi (the authors'
+    mean over the [N, K] tensor, to which lambda is calibrated). Conflict: mean over all Q x Q
+    point pairs of mu_a . mu_b [class_a != class_b] (0 without points).
+
+    The gradient is written out (softmax backward included) rather than taped: two GEMMs and a
+    handful of [A, P, K] passes per step, about half of what autograd spends.
+    ``features [A, P, D]``, ``point_features [A, Q, D]``, ``conflicts [A, Q, Q]`` (symmetric,
+    0 for padding), ``counts [A]``, ``centres [A, K, D]``; sigmas and ``weight`` [A].
+    Returns ``(loss [A], distortion [A], conflict [A], gradient [A, K, D])``.
+    """
+    pixels, k = features.shape[1], centres.shape[1]
+    scale = feature_scale(centres, sigma_xy, sigma_t)  # [A, 1, D]
+    both = torch.cat((centres * scale, centres), dim=1).transpose(1, 2)  # [A, D, 2K]
+    products = features @ both  # [A, P, 2K]: scaled and plain F_p . S_i
+    bias = -0.5 * (centres.square() * scale).sum(-1)  # [A, K]
+    mu = floored_softmax(products[..., :k] + bias[:, None, :])  # [A, P, K]
+    distance = (
+        features.square().sum(-1, keepdim=True)
+        + centres.square().sum(-1)[:, None, :]
+        - 2 * products[..., k:]
+    )  # |F_p - S_i|^2, [A, P, K]
+    weighted = mu * distance
+    norm = pixels * k
+    distortion = weighted.sum(dim=(1, 2)) / norm
+    # d distortion / d logits = mu (d - E_mu[d]) / (P K), the softmax backward.
+    d_logits = (weighted - mu * weighted.sum(-1, keepdim=True)) / norm  # [A, P, K]
+    pulled = mu.transpose(1, 2) @ features  # [A, K, D]
+    gradient = 2 / norm * (centres * mu.sum(1)[..., None] - pulled)
+
+    mu_points = floored_softmax(membership_logits(point_features, centres, scale))  # [A, Q, K]
+    pairs = counts.to(mu.dtype).square().clamp_min(1)[:, None, None]
+    conflict_pull = conflicts @ mu_points / pairs  # [A, Q, K]
+    conflict = (conflict_pull * mu_points).sum(dim=(1, 2))
+    g_points = 2 * weight[:, None, None] * conflict_pull  # d (lambda conflict) / d mu_points
+    d_points = mu_points * (g_points - (g_points * mu_points).sum(-1, keepdim=True))
+
+    # Through the logits F_p . (scale S_i) - |S_i|^2 scale / 2:
+    # scale * (sum_p g_pi F_p - S_i sum_p g_pi).
+    through_logits = (
+        d_logits.transpose(1, 2) @ features + d_points.transpose(1, 2) @ point_features
+    )
+    total_d = (d_logits.sum(1) + d_points.sum(1))[..., None]  # [A, K, 1]
+    gradient = gradient + scale * (through_logits - centres * total_d)
+    return distortion + weight * conflict, distortion, conflict, gradient
+
+
+def optimise_centres(
+    xy: torch.Tensor,
+    features: torch.Tensor,
+    points: PointFeatures,
+    grid: Grid,
+    members: tuple[MemberConfig, ...],
+    config: EngineConfig,
+    seeds: list[int],
+) -> torch.Tensor:
+    """Lowest-loss centres of every member of every image: float [B, M, K, 2 + C_T].
+
+    Each member starts from its own copy of the grid initialisation and draws its own pixels
+    each step from a generator seeded by the image's seed, so a result depends on neither the
+    batch it ran in nor the other members. The best iterate is a copy, taken before the update.
+    """
+    batch, num_pixels, _ = features.shape
+    num_members = len(members)
+    device = features.device
+    problems = batch * num_members
+    image_of = torch.arange(batch, device=device).repeat_interleave(num_members)  # [BM]
+    sigma_xy = torch.tensor([m.sigma_xy for m in members], device=device).repeat(batch)
+    sigma_t = torch.tensor([m.sigma_feature for m in members], device=device).repeat(batch)
+    weight = torch.tensor([m.conflict_weight for m in members], device=device).repeat(batch)
+
+    centres = initial_centres(xy, features, grid).repeat_interleave(num_members, dim=0)
+    draws = _pixel_draws(seeds, num_members, config, num_pixels).to(device)  # [BM, S, P]
+    x_max, y_max = (grid.width - 1) * grid.x_scale, (grid.height - 1) * grid.y_scale
+
+    flat_features = features.reshape(-1, features.shape[2])  # [B N, C_T]
+    point_features = torch.cat((points.xy, points.features), dim=-1)  # [B, Q, D]
+    adam = _Adam(centres)
+    plateau = _Plateau(problems, config, device)
+    best = centres.clone()
+    best_loss = torch.full((problems,), float("inf"), device=device)
+    for step in range(1, config.max_steps + 1):
+        active = torch.nonzero(~plateau.stopped).squeeze(1)  # [A]
+        if active.numel() == 0:
+            break
+        if step % config.clamp_every == 0:
+            centres[:, :, 0].clamp_(0, x_max)
+            centres[:, :, 1].clamp_(0, y_max)
+        live = centres[active]  # [A, K, D], a copy
+        images = image_of[active]
+        pixels = draws[active, step - 1]  # [A, P]
+        flat = (images[:, None] * num_pixels + pixels).reshape(-1)
+        pixel_t = flat_features.index_select(0, flat).view(*pixels.shape, -1)
+        pixel_features = torch.cat((xy[pixels], pixel_t), dim=-1)  # [A, P, D]
+        loss, _, _, gradient = loss_and_gradient(
+            pixel_features,
+            point_features[images],
+            points.conflicts[images],
+            points.counts[images],
+            live,
+            sigma_xy[active],
+            sigma_t[active],
+            weight[active],
+        )
+        improved = loss < best_loss[active]
+        best[active[improved]] = live[improved]
+        best_loss[active] = torch.minimum(best_loss[active], loss)
+        centres[active] = adam.step(active, live, gradient, plateau.lr[active])
+        plateau.step(active, loss)
+    return best.reshape(batch, num_members, *best.shape[1:])
+
+
+def _pixel_draws(
+    seeds: list[int], num_members: int, config: EngineConfig, num_pixels: int
+) -> torch.Tensor:
+    """Pixel indices for every member and step, int64 [B * M, steps, P], drawn uniformly (with
+    replacement, which at 3000 of ~300k pixels differs from the authors' randperm by ~0.5 %
+    repeats and lets a tiny image use the same code) from a CPU generator per image."""
+    per_step = min(config.pixels_per_step, num_pixels)
+    draws = []
+    for seed in seeds:
+        generator = torch.Generator().manual_seed(seed)
+        shape = (num_members, config.max_steps, per_step)
+        draws.append(torch.randint(num_pixels, shape, generator=generator))
+    return torch.cat(draws)
+
+
+class _Adam:
+    """torch.optim.Adam's update, per problem: each row has its own step count and lr."""
+
+    def __init__(self, params: torch.Tensor) -> None:
+        self.mean = torch.zeros_like(params)
+        self.square = torch.zeros_like(params)
+        self.steps = torch.zeros(params.shape[0], dtype=torch.float64, device=params.device)
+
+    def step(
+        self, rows: torch.Tensor, params: torch.Tensor, gradient: torch.Tensor, lr: torch.Tensor
+    ) -> torch.Tensor:
+        beta1, beta2 = ADAM_BETAS
+        self.steps[rows] += 1
+        mean = self.mean[rows].mul_(beta1).add_(gradient, alpha=1 - beta1)
+        square = self.square[rows].mul_(beta2).addcmul_(gradient, gradient, value=1 - beta2)
+        self.mean[rows], self.square[rows] = mean, square
+        steps = self.steps[rows]
+        correction1 = (1 - beta1**steps)[:, None, None]
+        correction2 = (1 - beta2**steps)[:, None, None]
+        denominator = (square.sqrt() / correction2.sqrt().to(square.dtype)).add_(ADAM_EPS)
+        step_size = (lr[:, None, None] / correction1).to(params.dtype)
+        return params - step_size * mean / denominator
+
+
+class _Plateau:
+    """ReduceLROnPlateau (mode min, relative threshold 1e-4, no cooldown) per problem, plus the
+    authors' stop once the lr falls below ``stop_learning_rate``. Learning rates stay float64 so
+    the decay hits the same values as Python floats do in torch's scheduler."""
+
+    def __init__(self, problems: int, config: EngineConfig, device: torch.device) -> None:
+        self.config = config
+        self.lr = torch.full((problems,), config.learning_rate, dtype=torch.float64, device=device)
+        self.best = torch.full((problems,), float("inf"), dtype=torch.float64, device=device)
+        self.bad_steps = torch.zeros(problems, dtype=torch.long, device=device)
+        self.stopped = torch.zeros(problems, dtype=torch.bool, device=device)
+
+    def step(self, rows: torch.Tensor, loss: torch.Tensor) -> None:
+        loss = loss.double()
+        better = loss < self.best[rows] * (1 - PLATEAU_THRESHOLD)
+        self.best[rows] = torch.where(better, loss, self.best[rows])
+        bad = torch.where(better, 0, self.bad_steps[rows] + 1)
+        reduce = bad > self.config.plateau_patience
+        lr = self.lr[rows]
+        reduced = torch.clamp_min(lr * self.config.plateau_factor, self.config.min_learning_rate)
+        lr = torch.where(reduce & (lr - reduced > PLATEAU_EPS), reduced, lr)
+        self.lr[rows] = lr
+        self.bad_steps[rows] = torch.where(reduce, 0, bad)
+        self.stopped[rows] = lr < self.config.stop_learning_rate

@@ -1,0 +1,289 @@
+"""Engine parts, each against a direct formula, and the fixes to the authors' released code."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from skimage.color import rgb2lab
+
+from plas.config import PAPER_ENSEMBLE, EngineConfig, MemberConfig
+from plas.engine.assign import CANDIDATES, assign_pixels, connected_segments
+from plas.engine.ensemble import vote
+from plas.engine.features import (
+    FullResolutionFeatures,
+    build_encoder,
+    inference_encoder,
+    pixel_features,
+    pixel_xy,
+    rgb_to_lab,
+    standardise,
+)
+from plas.engine.grid import grid_for
+from plas.engine.propagate import segment_means
+from plas.engine.superpixels import (
+    PointFeatures,
+    feature_scale,
+    initial_centres,
+    loss_and_gradient,
+    optimise_centres,
+)
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """CI shares two cores between jobs, where OpenMP threads waiting on each other run these
+    small problems many times slower than one thread does."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+QUICK = EngineConfig(max_steps=12)
+
+
+def _features(height: int, width: int, channels: int = 6, seed: int = 0) -> torch.Tensor:
+    """Smooth random features [1, N, C] with edges, like an encoder's."""
+    g = torch.Generator().manual_seed(seed)
+    coarse = torch.rand(1, channels, 4, 5, generator=g)
+    smooth = F.interpolate(coarse, size=(height, width), mode="bilinear")
+    return smooth.permute(0, 2, 3, 1).reshape(1, height * width, channels)
+
+
+# --- features -----------------------------------------------------------------------------
+
+
+def test_lab_matches_skimage_inside_and_outside_the_unit_range():
+    rng = np.random.default_rng(0)
+    for values in (rng.random((4, 5, 3)), rng.normal(0, 1.5, (4, 5, 3))):
+        ours = rgb_to_lab(torch.from_numpy(values).permute(2, 0, 1)[None])[0].permute(1, 2, 0)
+        np.testing.assert_allclose(ours.numpy(), rgb2lab(values), rtol=1e-6, atol=1e-6)
+
+
+def test_each_channel_is_standardised_by_its_own_std():
+    rng = np.random.default_rng(0)
+    image = np.stack(
+        [rng.normal(100, s, (20, 30)) for s in (5, 20, 40)], axis=-1
+    ).clip(0, 255).astype(np.uint8)
+    out = standardise(torch.from_numpy(image).permute(2, 0, 1)[None])[0]
+    np.testing.assert_allclose(out.mean(dim=(1, 2)).numpy(), 0, atol=1e-5)
+    # The authors divide by the red channel's std for all three: green and blue would be 4x, 8x.
+    np.testing.assert_allclose(out.std(dim=(1, 2), correction=0).numpy(), 1, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("shape", "grid_shape"),
+    [((460, 690), (8, 12)), ((480, 640), (8, 11)), ((500, 500), (10, 10)), ((690, 460), (12, 8)),
+     ((8, 12), (8, 12)), ((3, 100), (1, 57)), ((1, 1), (1, 1))],
+)
+def test_grid_follows_aspect_ratio_and_agrees_with_scaling_and_centres(shape, grid_shape):
+    grid = grid_for(*shape, 100)
+    assert (grid.rows, grid.cols) == grid_shape
+    features = _features(*shape, channels=3)
+    xy = pixel_xy(grid, "cpu")
+    centres = initial_centres(xy, features, grid)
+    assert centres.shape == (1, grid.num_cells, 5)  # 88 centres at 4:3, not 12 x 8
+    assert xy[:, 0].max() < grid.cols and xy[:, 1].max() < grid.rows
+    cells = grid.cell_of_pixels()
+    assert torch.bincount(cells, minlength=grid.num_cells).min() >= 1
+    # Each centre is its cell's mean X: one X unit per cell, the scaling the losses use.
+    torch.testing.assert_close(
+        centres[0, :, 0], torch.zeros(grid.num_cells).index_add_(0, cells, xy[:, 0])
+        / torch.bincount(cells).float()
+    )
+
+
+def test_encoder_handles_odd_sizes_and_bf16_stays_close_to_fp32():
+    config = EngineConfig()
+    encoder = build_encoder(config)
+    image = np.random.default_rng(0).integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    fp32 = pixel_features(image, encoder, config.model_copy(update={"precision": "fp32"}), "cpu")
+    bf16 = pixel_features(image, encoder, config, "cpu")
+    assert fp32.shape == (95, 37, 53)
+    assert torch.linalg.vector_norm(fp32, dim=0).mean().item() == pytest.approx(1.0, rel=1e-5)
+    assert ((bf16 - fp32).norm() / fp32.norm()).item() < 2e-2
+    with torch.inference_mode():
+        xylab = torch.rand(1, 5, 37, 53)
+        folded = inference_encoder(encoder, "fp32", torch.device("cpu"))
+        torch.testing.assert_close(folded(xylab), encoder(xylab), rtol=1e-4, atol=1e-5)
+
+
+def test_encoder_is_seeded():
+    a = build_encoder(EngineConfig(seed=3)).state_dict()
+    b = build_encoder(EngineConfig(seed=3)).state_dict()
+    c = build_encoder(EngineConfig(seed=4)).state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)
+
+
+def test_weights_load_plain_prefixed_and_wrapped(tmp_path):
+    source = build_encoder(EngineConfig(seed=7))
+    state = source.state_dict()
+    layouts = {
+        "plain.pth": state,
+        "prefixed.pth": {f"CNN.{k}": v for k, v in state.items()},
+        "authors.pth": {"net": {**{f"CNN.{k}": v for k, v in state.items()}, "other.w": torch.ones(1)}},
+    }
+    xylab = torch.rand(1, 5, 9, 11)
+    with torch.inference_mode():
+        expected = source(xylab)
+    for name, layout in layouts.items():
+        torch.save(layout, tmp_path / name)
+        loaded = build_encoder(EngineConfig(seed=0, weights=tmp_path / name))
+        with torch.inference_mode():
+            torch.testing.assert_close(loaded(xylab), expected)
+
+
+def test_mismatched_weights_are_a_clear_error(tmp_path):
+    state = build_encoder(EngineConfig()).state_dict()
+    broken = dict(state)
+    broken.pop("conv7_relu_layer.conv.weight")
+    broken["head.weight"] = torch.zeros(1)
+    torch.save(broken, tmp_path / "broken.pth")
+    with pytest.raises(ValueError, match=r"broken.pth.*missing keys \['conv7_relu_layer.conv.weight'\]"):
+        build_encoder(EngineConfig(weights=tmp_path / "broken.pth"))
+    torch.save(state, tmp_path / "narrow.pth")
+    with pytest.raises(ValueError, match="conv7_relu_layer.conv.weight has shape"):
+        build_encoder(EngineConfig(weights=tmp_path / "narrow.pth", feature_channels=20))
+
+
+def test_full_resolution_features_upsample_like_interpolate():
+    low = torch.rand(7 * 9, 4)
+    grid = grid_for(7, 9, 10)
+    source = FullResolutionFeatures(low, grid, 20, 25)
+    bands = list(source.bands(rows=6))
+    ours = torch.cat([features for _, _, features in bands])
+    expected = F.interpolate(low.T.reshape(1, 4, 7, 9), size=(20, 25), mode="bilinear")
+    torch.testing.assert_close(ours, expected[0].reshape(4, -1).T, rtol=1e-5, atol=1e-6)
+    xy = torch.cat([xy for _, xy, _ in bands]).view(20, 25, 2)
+    # X, Y in the processing grid's units at each full-resolution pixel's centre.
+    assert xy[0, 0, 0].item() == pytest.approx((0.5 * 9 / 25 - 0.5) * grid.x_scale)
+    assert xy[19, 24, 1].item() == pytest.approx((19.5 * 7 / 20 - 0.5) * grid.y_scale)
+
+
+# --- superpixels --------------------------------------------------------------------------
+
+
+def _optimise(members, height=24, width=36, seed=0, engine=QUICK):
+    grid = grid_for(height, width, 30)
+    features = _features(height, width)
+    xy = pixel_xy(grid, "cpu")
+    index = torch.tensor([0, 5, 200, 431, height * width - 1])
+    classes = torch.tensor([0, 1, 1, 2, 0])
+    points = PointFeatures.gather(xy, features, [index], [classes])
+    centres = optimise_centres(xy, features, points, grid, members, engine, [seed])
+    return centres[0], initial_centres(xy, features, grid)[0]
+
+
+def test_members_are_independent_of_each_other():
+    a, b, c = PAPER_ENSEMBLE
+    other = MemberConfig(sigma_feature=0.3, sigma_xy=0.9, conflict_weight=10.0)
+    first, _ = _optimise((a, b, c))
+    second, _ = _optimise((a, other, c))
+    # The released code optimised one shared tensor in place: member 3 started where 2 ended.
+    torch.testing.assert_close(first[0], second[0], rtol=0, atol=0)
+    torch.testing.assert_close(first[2], second[2], rtol=0, atol=0)
+    assert not torch.equal(first[1], second[1])
+
+
+def test_best_iterate_is_a_copy_not_the_last_step():
+    # A huge learning rate makes every step worse than the start: the best is the initial grid
+    # (the released code aliased the live parameter and so returned the last iterate).
+    diverging = QUICK.model_copy(update={"learning_rate": 50.0, "stop_learning_rate": 1e-9})
+    best, start = _optimise(PAPER_ENSEMBLE[:1], engine=diverging)
+    torch.testing.assert_close(best[0], start, rtol=0, atol=0)
+    moving, _ = _optimise(PAPER_ENSEMBLE[:1])
+    assert not torch.equal(moving[0], start)
+
+
+def test_a_point_at_the_origin_counts_in_the_conflict_loss():
+    grid = grid_for(10, 10, 4)
+    features = _features(10, 10)
+    xy = pixel_xy(grid, "cpu")
+    points = PointFeatures.gather(xy, features, [torch.tensor([0, 1])], [torch.tensor([0, 1])])
+    assert points.counts.tolist() == [2]
+    centres = initial_centres(xy, features, grid)
+    pixel = torch.cat((xy, features[0]), dim=1)[None]
+    _, _, conflict, _ = loss_and_gradient(
+        pixel, torch.cat((points.xy, points.features), -1), points.conflicts, points.counts,
+        centres, torch.tensor([0.6]), torch.tensor([0.5]), torch.tensor([1.0]),
+    )
+    assert conflict.item() > 0.1  # the released code dropped (0, 0): no pair, conflict 0
+
+
+# --- assignment ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("upsampled", [False, True])
+def test_tiled_assignment_equals_the_full_argmax(upsampled):
+    height, width = (70, 101)
+    low_h, low_w = (35, 50) if upsampled else (height, width)
+    grid = grid_for(low_h, low_w, 100)
+    assert grid.num_cells > CANDIDATES
+    features = _features(low_h, low_w, channels=5, seed=1)[0] * 2
+    xy = pixel_xy(grid, "cpu")
+    g = torch.Generator().manual_seed(0)
+    centres = initial_centres(xy, features[None], grid).repeat(3, 1, 1)
+    centres = centres + 0.3 * torch.randn(centres.shape, generator=g)
+    sx = torch.tensor([m.sigma_xy for m in PAPER_ENSEMBLE])
+    st = torch.tensor([m.sigma_feature for m in PAPER_ENSEMBLE])
+    source = FullResolutionFeatures(features, grid, height, width)
+    labels = assign_pixels(source, centres, sx, st)  # [3, N]
+    full = torch.cat([torch.cat((b_xy, b_f), 1) for _, b_xy, b_f in source.bands(rows=height)])
+    # The paper's membership, with explicit distances: softmax is monotone, so argmax it.
+    scale = feature_scale(centres, sx, st)  # [3, 1, D]
+    logits = -0.5 * ((full[None, :, None, :] - centres[:, None]) ** 2 * scale[:, :, None]).sum(-1)
+    chosen = logits.gather(2, labels[..., None].long())[..., 0]
+    torch.testing.assert_close(chosen, logits.amax(-1), rtol=0, atol=1e-4)  # only exact ties differ
+    assert (labels == logits.argmax(-1)).float().mean() > 0.999
+
+
+def test_segment_means_at_full_and_processing_resolution():
+    low = torch.rand(6 * 8, 3)
+    segments = torch.randint(0, 4, (12 * 16,))
+    same = segment_means(segments[: 6 * 8], 4, FullResolutionFeatures(low, grid_for(6, 8, 4), 6, 8))
+    for s in range(4):
+        torch.testing.assert_close(same[s], low[segments[: 6 * 8] == s].mean(0))
+    # Upsampled 2x: every full-resolution pixel counts with its nearest low-resolution feature.
+    up = segment_means(segments, 4, FullResolutionFeatures(low, grid_for(6, 8, 4), 12, 16))
+    nearest = low.view(6, 8, 3).repeat_interleave(2, 0).repeat_interleave(2, 1).reshape(-1, 3)
+    for s in range(4):
+        torch.testing.assert_close(up[s], nearest[segments == s].mean(0))
+
+
+# --- connectivity -------------------------------------------------------------------------
+
+
+def test_connectivity_merges_small_islands_but_never_a_labelled_one():
+    labels = np.zeros((20, 20), dtype=np.int64)
+    labels[:, 10:] = 1
+    labels[4:6, 4:6] = 2  # island of 4 pixels, no point
+    labels[14:16, 4:6] = 3  # island of 4 pixels holding a point
+    labels[0, 19] = 0  # one stray pixel of label 0 inside label 1: its own component
+    protected = np.array([14 * 20 + 4])
+    segments = connected_segments(labels, protected, min_size=10)
+    assert segments.dtype == np.int32
+    assert len(np.unique(segments)) == 3  # left, right, the labelled island
+    assert segments[4, 4] == segments[0, 0]
+    assert segments[14, 4] != segments[0, 0]
+    assert segments[0, 19] == segments[0, 10]
+    # Segments are connected components: one label in two pieces gives two ids.
+    split = np.zeros((5, 9), dtype=np.int64)
+    split[:, 4] = 1
+    assert len(np.unique(connected_segments(split, np.array([], dtype=np.int64), 0))) == 3
+
+
+# --- ensemble -----------------------------------------------------------------------------
+
+
+def test_vote_majority_unlabelled_and_documented_tie_rules():
+    members = np.array(
+        [[0, 1, 255, 255, 1, 4], [1, 1, 255, 255, 2, 4], [2, 3, 3, 255, 255, 4]], dtype=np.uint8
+    )
+    winner, agreement = vote(members, "last_member")
+    assert winner.tolist() == [2, 1, 3, 255, 2, 4]
+    assert agreement.tolist() == [1, 2, 1, 0, 1, 3]
+    winner, agreement = vote(members, "lowest_class")
+    assert winner.tolist() == [0, 1, 3, 255, 1, 4]
+    assert agreement.tolist() == [1, 2, 1, 0, 1, 3]
