@@ -47,7 +47,7 @@ def write_demo_survey(
     n_images: int = 6,
     seed: int = 0,
     size: tuple[int, int] = (240, 320),
-    points_per_image: int = 50,
+    points_per_image: int = 100,
 ) -> Path:
     """Write ``images/``, ``masks/``, ``points.csv`` and ``labelset.csv`` under ``folder``.
 
@@ -78,7 +78,7 @@ def _class_map(rng: np.random.Generator, size: tuple[int, int]) -> np.ndarray:
     """Blobby regions: each pixel takes the class whose smoothed random field is highest."""
     height, width = size
     fields = rng.normal(size=(len(DEMO_CLASSES), height, width))
-    smooth = np.stack([_smooth_unit(f, sigma=min(size) / 14) for f in fields])
+    smooth = np.stack([_smooth_unit(f, sigma=min(size) / 12) for f in fields])
     smooth[0] += 0.3  # sand is the most common substrate, as on most reef flats
     return np.argmax(smooth, axis=0).astype(np.uint8)
 

@@ -17,7 +17,7 @@ def test_demo_survey_is_deterministic_and_points_agree_with_masks(tmp_path):
     labelset = read_labelset(first / "labelset.csv", "coralnet")
     assert labelset.codes == tuple(c.code for c in DEMO_CLASSES)
     table, rejected = read_coralnet_points(first / "points.csv", labelset)
-    assert not rejected and len(table) == 2 * 50
+    assert not rejected and len(table) == 2 * 100
     for name, group in table.groupby("image"):
         mask = np.array(Image.open(first / "masks" / name))
         assert np.array_equal(mask[group["row"], group["column"]], group["class_index"])
