@@ -106,10 +106,33 @@ class TrainConfig(Strict):
     encoder_weights: Path | None = Field(None, description="local encoder weights; None = random")
     model_weights: Path | None = Field(None, description="local full-model weights to start from")
     epochs: int = Field(500, ge=1)
-    batch_size: int = Field(4, ge=1)
-    crop_size: int = Field(256, ge=32)
+    batch_size: int = Field(4, ge=2, description="crops per step; >= 2 for batch norm")
+    crop_size: int = Field(256, ge=32, description="square training crop side, a multiple of 32")
+    crops_per_image: int = Field(1, ge=1, description="random crops drawn per image per epoch")
+    scale: float = Field(
+        1.0, gt=0, le=1, description="images (and masks, nearest) are resized by this first"
+    )
     learning_rate: float = Field(1e-3, gt=0)
-    early_stopping_patience: int | None = Field(None, ge=1)
-    num_workers: int = Field(0, ge=0)
+    early_stopping_patience: int | None = Field(
+        None, ge=1, description="stop after this many epochs without a better validation mIoU"
+    )
+    num_workers: int = Field(0, ge=0, description="DataLoader worker processes")
+    precision: Literal["auto", "fp32", "bf16"] = Field(
+        "auto", description="'auto': fp16 AMP on CUDA, fp32 on CPU; 'bf16': bf16 autocast anywhere"
+    )
+    tile_size: int = Field(512, ge=32, description="inference tile side (scaled pixels), x32")
+    tile_overlap: int = Field(64, ge=0, description="overlap of neighbouring inference tiles")
     seed: int = 0
     device: str = "auto"
+
+    @model_validator(mode="after")
+    def _sizes_fit_the_network(self) -> TrainConfig:
+        for name in ("crop_size", "tile_size"):
+            if getattr(self, name) % 32:
+                raise ValueError(f"{name} must be a multiple of 32, got {getattr(self, name)}")
+        if self.tile_overlap >= self.tile_size // 2:
+            raise ValueError(
+                f"tile_overlap ({self.tile_overlap}) must be under half of tile_size "
+                f"({self.tile_size})"
+            )
+        return self

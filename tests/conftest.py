@@ -10,6 +10,10 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
+# OpenMP threads that spin while waiting make torch many times slower when other processes
+# (Dask workers, a Prefect server) share the cores; set before anything imports torch.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 # Prefect must never phone home or share state between test runs.
 os.environ.setdefault("PREFECT_HOME", tempfile.mkdtemp(prefix="plas-test-prefect-"))
 os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"

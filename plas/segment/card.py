@@ -1,0 +1,60 @@
+"""Model cards: a JSON file beside every checkpoint saying what it was trained on and how well
+it did, so a model found on a disk a year later can still be trusted (or not)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from plas.version import __version__
+
+
+def card_path(checkpoint: Path) -> Path:
+    """``best.pt`` -> ``best.card.json``."""
+    return checkpoint.with_suffix(".card.json")
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def build_card(
+    checkpoint: Path,
+    *,
+    data: dict[str, Any],
+    parameters: dict[str, Any],
+    metrics: dict[str, Any],
+    class_names: list[str],
+) -> dict[str, Any]:
+    return {
+        "model": "DeepLabV3Plus (segmentation-models-pytorch)",
+        "checkpoint": checkpoint.name,
+        "checkpoint_sha256": file_sha256(checkpoint),
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "code_version": __version__,
+        "classes": class_names,
+        "data": data,
+        "parameters": parameters,
+        "metrics": metrics,
+    }
+
+
+def write_card(checkpoint: Path, card: dict[str, Any]) -> Path:
+    """Write the card atomically (temporary file, then rename) beside ``checkpoint``."""
+    path = card_path(checkpoint)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary.write_text(json.dumps(card, indent=2, sort_keys=False) + "\n")
+    os.replace(temporary, path)
+    return path
+
+
+def read_card(checkpoint: str | Path) -> dict[str, Any]:
+    return json.loads(card_path(Path(checkpoint)).read_text())

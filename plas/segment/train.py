@@ -1,0 +1,351 @@
+"""Train DeepLabv3+ on (propagated or dense) masks, resumable after a kill or a task retry.
+
+Every epoch ends with an atomic ``last.pt`` (model, optimiser, loss scaler, epoch, RNG state,
+best score, history) and, when validation mIoU improved, ``best.pt``; each gets a model card.
+A new call with the same ``out_dir`` continues from ``last.pt``: the epoch counter goes on, and
+because every crop is drawn from a generator seeded by (seed, epoch, index) the resumed run
+sees the data it would have seen without the interruption.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch.utils.data import DataLoader
+
+from plas.config import TrainConfig
+from plas.metrics import IGNORE
+from plas.segment.card import build_card, write_card
+from plas.segment.data import CropDataset, EpochSampler, Sample, in_memory
+from plas.segment.evaluate import evaluate_model
+from plas.segment.model import (
+    atomic_save,
+    autocast,
+    build_model,
+    read_checkpoint,
+    resolve_device,
+    uses_grad_scaler,
+)
+from plas.segment.predict import InferenceSettings
+from plas.version import __version__
+
+log = logging.getLogger(__name__)
+
+LAST = "last.pt"
+BEST = "best.pt"
+CHECKPOINT_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class SegmentationData:
+    """What to train on: split samples, the label set's class names, and a description of the
+    data for the model card (catalogue version, surveys, label source ...; JSON values only)."""
+
+    train: Sequence[Sample]
+    validation: Sequence[Sample]
+    class_names: Sequence[str]
+    description: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.class_names)
+
+    def card_data(self) -> dict[str, Any]:
+        return {
+            **self.description,
+            "train_images": len(self.train),
+            "validation_images": len(self.validation),
+            "train_groups": sorted({s.group for s in self.train}),
+            "validation_groups": sorted({s.group for s in self.validation}),
+        }
+
+
+@dataclass(frozen=True)
+class EpochRecord:
+    """One epoch: mean training loss per labelled pixel, validation scores (None without
+    validation samples), and wall-clock seconds."""
+
+    epoch: int
+    loss: float
+    seconds: float
+    pa: float | None = None
+    mpa: float | None = None
+    miou: float | None = None
+
+    def log_line(self, epochs: int) -> str:
+        line = f"epoch {self.epoch}/{epochs} loss {self.loss:.4f}"
+        if self.miou is not None:
+            line += (
+                f" val PA {100 * self.pa:.2f} mPA {100 * self.mpa:.2f} mIoU {100 * self.miou:.2f}"
+            )
+        return line + f" {self.seconds:.1f} s/epoch"
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    out_dir: Path
+    last_checkpoint: Path
+    best_checkpoint: Path
+    epochs_completed: int
+    best_epoch: int
+    best_miou: float | None
+    history: list[EpochRecord]
+    stopped_early: bool
+    resumed_from_epoch: int  # 0 = started fresh
+
+
+@dataclass
+class _Progress:
+    """The training state a checkpoint must carry besides the weights."""
+
+    epoch: int = 0
+    best_miou: float | None = None
+    best_epoch: int = 0
+    epochs_without_improvement: int = 0
+    stopped_early: bool = False
+    history: list[EpochRecord] = field(default_factory=list)
+
+
+def train_segmenter(
+    data: SegmentationData,
+    config: TrainConfig,
+    out_dir: str | Path,
+    *,
+    resume: bool = True,
+    on_epoch_end: Callable[[EpochRecord], None] | None = None,
+) -> TrainResult:
+    """Train (or continue training) until ``config.epochs`` or early stopping; see module doc.
+
+    A finished run called again returns at once: that is what makes a retried task cheap.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    device = resolve_device(config.device)
+    resuming = resume and (out_dir / LAST).is_file()
+    # Starting weights are only read for a fresh run; a resumed one takes the checkpoint's.
+    model = build_model(config, data.num_classes, load_weights=not resuming).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    scaler = torch.amp.GradScaler(device.type, enabled=uses_grad_scaler(device, config.precision))
+    progress = _Progress()
+    torch.manual_seed(config.seed)
+    if resuming:
+        progress = _restore(out_dir / LAST, config, data, model, optimizer, scaler)
+        log.info("resuming %s after epoch %d", out_dir / LAST, progress.epoch)
+    resumed_from = progress.epoch
+    if progress.stopped_early or progress.epoch >= config.epochs:
+        return _result(out_dir, progress, resumed_from)
+
+    dataset = CropDataset(
+        data.train,
+        crop_size=config.crop_size,
+        scale=config.scale,
+        crops_per_image=config.crops_per_image,
+        seed=config.seed,
+    )
+    batch_size = min(config.batch_size, len(dataset))
+    if batch_size < 2:
+        raise ValueError("training needs at least 2 crops per epoch (batch norm); add images")
+    sampler = EpochSampler(len(dataset), config.seed)
+    loader = DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        num_workers=config.num_workers,
+        persistent_workers=config.num_workers > 0,
+        pin_memory=device.type == "cuda",
+        drop_last=True,  # a batch of one would break batch norm in the ASPP pooling branch
+    )
+    validation = [in_memory(s) for s in data.validation]  # decoded once, scored every epoch
+    settings = InferenceSettings(
+        scale=config.scale,
+        tile_size=config.tile_size,
+        tile_overlap=config.tile_overlap,
+        batch_size=config.batch_size,
+        device=str(device),
+        precision=config.precision,
+    )
+    for epoch in range(progress.epoch + 1, config.epochs + 1):
+        started = time.perf_counter()
+        sampler.set_epoch(epoch)
+        loss = _train_one_epoch(model, loader, optimizer, scaler, device, config.precision)
+        scores = None
+        if validation:
+            scores = evaluate_model(model, validation, data.class_names, settings).scores
+        record = EpochRecord(
+            epoch=epoch,
+            loss=loss,
+            seconds=time.perf_counter() - started,
+            pa=scores.pa if scores else None,
+            mpa=scores.mpa if scores else None,
+            miou=scores.miou if scores else None,
+        )
+        improved = _update(progress, record, config)
+        _save(out_dir, model, optimizer, scaler, progress, config, data, improved)
+        log.info(record.log_line(config.epochs))
+        if on_epoch_end is not None:
+            on_epoch_end(record)
+        if progress.stopped_early:
+            log.info("early stop: no better validation mIoU for %d epochs",
+                     config.early_stopping_patience)
+            break
+    return _result(out_dir, progress, resumed_from)
+
+
+def _train_one_epoch(model, loader, optimizer, scaler, device, precision) -> float:
+    """Mean cross-entropy per labelled pixel (ignore = 255) over one epoch."""
+    model.train()
+    loss_sum, labelled_sum = 0.0, 0
+    for images, masks in loader:  # [B, 3, S, S], [B, S, S]
+        images = images.to(device, non_blocking=True)
+        masks = masks.to(device, non_blocking=True)
+        labelled = int((masks != IGNORE).sum())
+        if labelled == 0:
+            continue
+        with autocast(device, precision):
+            logits = model(images)  # [B, C, S, S]
+        loss = F.cross_entropy(logits.float(), masks, ignore_index=IGNORE, reduction="sum")
+        optimizer.zero_grad(set_to_none=True)
+        scaler.scale(loss / labelled).backward()
+        scaler.step(optimizer)
+        scaler.update()
+        loss_sum += float(loss.detach())
+        labelled_sum += labelled
+    if labelled_sum == 0:
+        raise ValueError("no labelled pixel in any training crop of this epoch")
+    return loss_sum / labelled_sum
+
+
+def _update(progress: _Progress, record: EpochRecord, config: TrainConfig) -> bool:
+    """Fold one epoch into the progress; True when it is the new best (by validation mIoU, or
+    every epoch when there is no validation set)."""
+    progress.epoch = record.epoch
+    progress.history.append(record)
+    improved = record.miou is None or progress.best_miou is None or record.miou > progress.best_miou
+    if improved:
+        progress.best_miou = record.miou
+        progress.best_epoch = record.epoch
+        progress.epochs_without_improvement = 0
+    else:
+        progress.epochs_without_improvement += 1
+    patience = config.early_stopping_patience
+    progress.stopped_early = patience is not None and progress.epochs_without_improvement >= patience
+    return improved
+
+
+def _save(out_dir, model, optimizer, scaler, progress, config, data, improved) -> None:
+    model_state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    meta = {
+        "format": CHECKPOINT_FORMAT,
+        "code_version": __version__,
+        "config": config.model_dump(mode="json"),
+        "num_classes": data.num_classes,
+        "class_names": list(data.class_names),
+        "data": json.loads(json.dumps(data.card_data())),
+        "epoch": progress.epoch,
+        "best_miou": progress.best_miou,
+        "best_epoch": progress.best_epoch,
+        "epochs_without_improvement": progress.epochs_without_improvement,
+        "stopped_early": progress.stopped_early,
+        "history": [asdict(r) for r in progress.history],
+    }
+    last = {
+        **meta,
+        "model": model_state,
+        "optimizer": optimizer.state_dict(),
+        "scaler": scaler.state_dict(),
+        "rng": _rng_state(),
+    }
+    # best.pt before last.pt: a kill in between leaves last.pt one epoch behind, and resuming
+    # redoes that epoch, so last.pt never names a best epoch that best.pt does not hold.
+    if improved:
+        atomic_save({**meta, "model": model_state}, out_dir / BEST)
+        _write_card(out_dir / BEST, meta, data, progress.history[-1])
+    atomic_save(last, out_dir / LAST)
+    _write_card(out_dir / LAST, meta, data, progress.history[-1])
+
+
+def _write_card(checkpoint: Path, meta: dict, data: SegmentationData, record: EpochRecord) -> None:
+    metrics = {
+        "epoch": record.epoch,
+        "train_loss": record.loss,
+        "validation": None
+        if record.miou is None
+        else {"pa": record.pa, "mpa": record.mpa, "miou": record.miou},
+        "best_epoch": meta["best_epoch"],
+        "best_validation_miou": meta["best_miou"],
+        "seconds_per_epoch": record.seconds,
+        "history": meta["history"],
+    }
+    parameters = {**meta["config"], "num_classes": meta["num_classes"], "optimizer": "Adam"}
+    card = build_card(
+        checkpoint,
+        data=meta["data"],
+        parameters=parameters,
+        metrics=metrics,
+        class_names=meta["class_names"],
+    )
+    write_card(checkpoint, card)
+
+
+def _rng_state() -> dict[str, Any]:
+    state: dict[str, Any] = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+# Settings that may change between a run and its resumption (more epochs, other loaders ...).
+_RESUMABLE_CHANGES = {
+    "epochs", "early_stopping_patience", "num_workers", "device", "tile_size", "tile_overlap",
+}
+
+
+def _restore(path, config, data, model, optimizer, scaler) -> _Progress:
+    checkpoint = read_checkpoint(path)
+    saved = checkpoint["config"]
+    current = config.model_dump(mode="json")
+    changed = sorted(k for k in current if k not in _RESUMABLE_CHANGES and saved.get(k) != current[k])
+    if changed or checkpoint["num_classes"] != data.num_classes:
+        details = [f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in changed]
+        if checkpoint["num_classes"] != data.num_classes:
+            details.append(f"num_classes: {checkpoint['num_classes']} -> {data.num_classes}")
+        raise ValueError(
+            f"{path}: cannot resume, the settings differ ({'; '.join(details)}); "
+            "use another output folder or resume=False"
+        )
+    model.load_state_dict(checkpoint["model"])
+    optimizer.load_state_dict(checkpoint["optimizer"])
+    scaler.load_state_dict(checkpoint["scaler"])
+    torch.set_rng_state(checkpoint["rng"]["torch"])
+    if "cuda" in checkpoint["rng"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(checkpoint["rng"]["cuda"])
+    return _Progress(
+        epoch=int(checkpoint["epoch"]),
+        best_miou=checkpoint["best_miou"],
+        best_epoch=int(checkpoint["best_epoch"]),
+        epochs_without_improvement=int(checkpoint["epochs_without_improvement"]),
+        stopped_early=bool(checkpoint["stopped_early"]),
+        history=[EpochRecord(**r) for r in checkpoint["history"]],
+    )
+
+
+def _result(out_dir: Path, progress: _Progress, resumed_from: int) -> TrainResult:
+    return TrainResult(
+        out_dir=out_dir,
+        last_checkpoint=out_dir / LAST,
+        best_checkpoint=out_dir / BEST,
+        epochs_completed=progress.epoch,
+        best_epoch=progress.best_epoch,
+        best_miou=progress.best_miou,
+        history=list(progress.history),
+        stopped_early=progress.stopped_early,
+        resumed_from_epoch=resumed_from,
+    )
