@@ -1,0 +1,12 @@
+"""Prefect flows that run the plas library over survey archives on Dask workers.
+
+`flows/` is the only place that knows about Prefect and Dask: each task calls one `plas/`
+function, and :mod:`flows.runtime` alone decides where things run (embedded Prefect or a server,
+a LocalCluster, a scheduler address or dask-cuda) and where cached results live.
+"""
+
+import os
+
+# The embedded (serverless) mode starts a temporary Prefect server; on a busy laptop or CI runner
+# its default 20 s start-up allowance is too short. Set before Prefect reads its settings.
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")

@@ -1,0 +1,67 @@
+"""`benchmark_methods`: the side-by-side propagation benchmark (plas.report.benchmark) as a flow
+that publishes its table, mIoU-vs-points plot and qualitative grid as Prefect artifacts."""
+
+from __future__ import annotations
+
+import base64
+import math
+from pathlib import Path
+from typing import Any
+
+from prefect import flow, get_run_logger, task
+from prefect.artifacts import create_markdown_artifact, create_table_artifact
+from prefect.cache_policies import NO_CACHE
+from pydantic import Field
+
+from flows.params import SurveyParams
+from plas.catalog import load_catalog
+from plas.report import DEFAULT_METHODS, DEFAULT_POINTS
+
+
+class BenchmarkParams(SurveyParams):
+    methods: list[str] = Field(list(DEFAULT_METHODS), description="methods to compare")
+    points: list[int] = Field(list(DEFAULT_POINTS), description="points per image to sample")
+    limit: int | None = Field(None, ge=1, description="first N images only")
+    max_side: int | None = Field(None, ge=16, description="downscale images to this longest side")
+    out: str | None = Field(None, description="output folder; None = <storage root>/benchmarks/<survey>")
+
+
+@task(name="run-benchmark", cache_policy=NO_CACHE)
+def benchmark_task(params: BenchmarkParams) -> dict[str, Any]:
+    """Load the survey's images and dense masks, run every method, write the outputs."""
+    from plas.report.benchmark import load_benchmark_data, run_benchmark, table_markdown, write_benchmark
+
+    logger = get_run_logger()
+    catalog = load_catalog(params.catalog)
+    data = load_benchmark_data(catalog, params.survey, limit=params.limit, max_side=params.max_side)
+    result = run_benchmark(data, methods=params.methods, points_per_image=params.points, progress=logger.info)
+    out = params.out or f"{catalog.storage.root}/benchmarks/{params.survey}"
+    paths = write_benchmark(result, out)
+    return {
+        "rows": [_jsonable_row(row) for row in result.table.to_dict(orient="records")],
+        "markdown": table_markdown(result.table, result.labelset),
+        "files": {name: str(path) for name, path in paths.items()},
+    }
+
+
+def _jsonable_row(row: dict[str, Any]) -> dict[str, Any]:
+    return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()}
+
+
+def _embedded_png(path: str) -> str:
+    return "data:image/png;base64," + base64.b64encode(Path(path).read_bytes()).decode()
+
+
+@flow(name="benchmark-methods", log_prints=True)
+def benchmark_methods(params: BenchmarkParams) -> dict[str, Any]:
+    """Compare propagation methods on a survey with dense masks and publish the results."""
+    outcome = benchmark_task(params)
+    key = "benchmark-" + "".join(c if c.isalnum() else "-" for c in params.survey.lower())
+    create_table_artifact(outcome["rows"], key=key, description=f"Benchmark on {params.survey}")
+    figures = [f"![{name}]({_embedded_png(path)})" for name, path in outcome["files"].items() if path.endswith(".png")]
+    create_markdown_artifact(
+        "\n\n".join([f"# Benchmark: {params.survey}", outcome["markdown"], *figures]),
+        key=key + "-report",
+        description=f"Benchmark table, mIoU vs points and a qualitative grid for {params.survey}",
+    )
+    return outcome

@@ -1,0 +1,72 @@
+"""`predict_survey`: run a trained segmenter over a whole survey into the Zarr store
+(kind "predicted", beside the propagated masks).
+
+Cached by (model SHA-256, the survey's image ids, code version); inside, images already
+predicted are skipped, so a retry or a grown survey only predicts what is missing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+from prefect import flow, task
+from prefect.cache_policies import CacheKeyFnPolicy
+from prefect.tasks import exponential_backoff
+from pydantic import Field
+
+from flows import runtime
+from flows.params import SurveyParams
+from flows.retry import is_transient
+from plas.catalog import load_catalog
+from plas.version import __version__
+
+
+class PredictParams(SurveyParams):
+    model: str = Field(..., description="checkpoint to run (best.pt of a training run)")
+
+
+def _prediction_key(context: Any, parameters: dict[str, Any]) -> str:
+    payload = "\n".join([parameters["model_sha256"], parameters["survey"], *parameters["image_ids"], __version__])
+    return "plas-predict-" + hashlib.sha256(payload.encode()).hexdigest()
+
+
+@task(
+    name="predict-survey",
+    cache_policy=CacheKeyFnPolicy(cache_key_fn=_prediction_key),
+    persist_result=True,
+    retries=2,
+    retry_delay_seconds=exponential_backoff(backoff_factor=2),
+    retry_condition_fn=is_transient,
+)
+def predict_task(
+    catalog_path: str, survey: str, model_path: str, model_sha256: str, image_ids: list[str]
+) -> dict[str, Any]:
+    from plas.segment.predict import predict_survey as predict
+    from plas.store.masks import MaskStore
+    from plas.store.parquet import append_quarantine
+
+    catalog = load_catalog(catalog_path)
+    report = predict(catalog.storage.root, survey, model_path, device=catalog.training.device)
+    if report.rejections:  # unreadable images: recorded, not retried
+        append_quarantine(catalog.storage.root, survey, report.rejections)
+    MaskStore(catalog.storage.root).consolidate()
+    return {
+        "survey": survey,
+        "written": report.written,
+        "skipped": report.skipped,
+        "rejected": [str(r) for r in report.rejections],
+        "seconds": report.seconds,
+    }
+
+
+@flow(name="predict-survey", log_prints=True)
+def predict_survey(params: PredictParams) -> dict[str, Any]:
+    from plas.segment.card import file_sha256
+    from plas.store.parquet import read_images
+
+    catalog = load_catalog(params.catalog)
+    image_ids = sorted(read_images(catalog.storage.root, params.survey)["image_id"])
+    predict = predict_task.with_options(result_storage=runtime.result_storage(catalog.storage.root))
+    return predict(params.catalog, params.survey, params.model, file_sha256(Path(params.model)), image_ids)

@@ -1,0 +1,244 @@
+"""`propagate_survey`: dense masks for every image of a survey, on Dask, cached per shard.
+
+Granularity: one Prefect task per shard of ``compute.batch_size`` images, and one Dask task per
+Prefect task. The shard's cache key is the hash of its images' keys (image content hash, points,
+propagation config, code version) plus the survey and store, so an unchanged rerun is one cache
+hit per shard and no Dask work. Inside a shard that does run, the worker skips images whose
+stored mask already carries the same key, so an interrupted run resumes image by image, and a
+grown archive recomputes only its new images even though the shard boundaries moved.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from prefect import flow, get_run_logger, task
+from prefect.artifacts import create_progress_artifact, create_table_artifact, update_progress_artifact
+from prefect.cache_policies import CacheKeyFnPolicy
+from prefect.futures import as_completed
+from prefect.task_runners import ThreadPoolTaskRunner
+from prefect.tasks import exponential_backoff
+from pydantic import BaseModel
+
+from flows import runtime
+from flows.params import PropagateParams
+from flows.retry import is_transient
+from flows.worker import EncoderPlugin, ImageJob, ImageOutcome, Shard, image_key, plugin_name, propagate_shard
+from plas.catalog import Catalog, load_catalog
+from plas.quarantine import Rejection
+from plas.store import parquet
+from plas.store.masks import MaskStore, labelset_attrs
+from plas.version import __version__
+
+# Prefect threads that wait on Dask futures; more than any cluster here has task slots, so Dask,
+# not the thread pool, decides what runs when.
+SHARDS_IN_FLIGHT = 64
+
+
+class PropagationSummary(BaseModel):
+    """What a propagation run did, counted per image and per shard."""
+
+    survey: str
+    images: int
+    points: int
+    shards: int
+    shard_cache_hits: int
+    images_from_cache: int
+    computed: int
+    already_stored: int
+    quarantined: int
+    no_points: int
+    seconds: float
+    engine_seconds_per_image: float
+
+
+def _shard_cache_key(context: Any, parameters: dict[str, Any]) -> str:
+    return "plas-propagate-" + parameters["shard"].key
+
+
+@task(
+    name="propagate-shard",
+    task_run_name="propagate-{shard.survey}-{index}",
+    cache_policy=CacheKeyFnPolicy(cache_key_fn=_shard_cache_key),
+    persist_result=True,
+    retries=3,
+    retry_delay_seconds=exponential_backoff(backoff_factor=2),
+    retry_jitter_factor=0.5,
+    retry_condition_fn=is_transient,
+)
+def propagate_shard_task(shard: Shard, index: int, resources: dict[str, float] | None) -> list[ImageOutcome]:
+    """Run one shard on the Dask cluster and wait for its small list of outcomes."""
+    client = runtime.active_client()
+    if client is None:
+        raise RuntimeError("propagate_shard_task needs flows.runtime.dask_client() to be open")
+    # Dask reschedules the shard itself if its worker dies; the retry here covers the rest.
+    future = client.submit(propagate_shard, shard, resources=resources, pure=False, retries=1)
+    return future.result()
+
+
+def image_jobs(catalog: Catalog, survey: str) -> list[ImageJob]:
+    """One job per catalogued image, with its points and the key its mask will carry."""
+    root = catalog.storage.root
+    images = parquet.read_images(root, survey).sort_values("name")
+    points = parquet.read_points(root, survey)
+    config = catalog.propagation_for(survey, parquet.read_labelset(root, survey))
+    by_image = {image_id: rows for image_id, rows in points.groupby("image_id", sort=False)}
+    empty = pd.DataFrame({"row": [], "column": [], "class_index": []})
+    jobs = []
+    for image in images.itertuples(index=False):
+        rows = by_image.get(image.image_id, empty)
+        columns = tuple(rows[c].to_numpy(np.int32) for c in ("row", "column", "class_index"))
+        jobs.append(
+            ImageJob(
+                image_id=image.image_id,
+                name=image.name,
+                uri=image.uri,
+                rows=columns[0],
+                cols=columns[1],
+                classes=columns[2],
+                key=image_key(image.image_id, columns, config, __version__),
+            )
+        )
+    return jobs
+
+
+def make_shards(
+    catalog: Catalog, survey: str, jobs: list[ImageJob], batch_size: int, overwrite: bool = False
+) -> list[Shard]:
+    root = catalog.storage.root
+    labelset = parquet.read_labelset(root, survey)
+    config = catalog.propagation_for(survey, labelset)
+    attrs = {
+        "method": "plas-ensemble" if config.ensemble else "plas-single",
+        "parameters": config.model_dump(mode="json"),
+        "labelset": labelset_attrs(labelset),
+    }
+    return [
+        Shard(
+            survey=survey,
+            store_root=mask_store_root(catalog),
+            config=config,
+            jobs=tuple(jobs[start : start + batch_size]),
+            mask_attrs=attrs,
+            plugin_name=plugin_name(config.engine),
+            overwrite=overwrite,
+        )
+        for start in range(0, len(jobs), batch_size)
+    ]
+
+
+def mask_store_root(catalog: Catalog) -> str:
+    return catalog.storage.root
+
+
+def _quarantine(catalog: Catalog, survey: str, outcomes: list[ImageOutcome]) -> None:
+    rejections = [
+        Rejection(source=o.uri, item=o.name, row=None, reason=o.reason)
+        for o in outcomes
+        if o.status == "quarantined"
+    ]
+    if rejections:
+        parquet.append_quarantine(catalog.storage.root, survey, rejections)
+
+
+@flow(name="propagate-survey", task_runner=ThreadPoolTaskRunner(max_workers=SHARDS_IN_FLIGHT), log_prints=True)
+def propagate_survey(params: PropagateParams) -> PropagationSummary:
+    """Propagate every image of one survey into the Zarr mask store."""
+    logger = get_run_logger()
+    started = time.perf_counter()
+    catalog = load_catalog(params.catalog)
+    jobs = image_jobs(catalog, params.survey)
+    batch_size = params.batch_size or catalog.compute.batch_size
+    shards = make_shards(catalog, params.survey, jobs, batch_size, overwrite=params.refresh_cache)
+    shard_task = propagate_shard_task.with_options(
+        result_storage=runtime.result_storage(catalog.storage.root),
+        refresh_cache=params.refresh_cache,
+    )
+    progress = create_progress_artifact(
+        0.0, key=f"propagation-{_artifact_slug(params.survey)}", description=f"{params.survey}: shards done"
+    )
+    outcomes: list[ImageOutcome] = []
+    failures: list[str] = []
+    cache_hits = images_from_cache = 0
+    with runtime.dask_client(catalog.compute.scheduler_address, catalog.compute.n_workers) as client:
+        register_encoder_plugin(client, shards, catalog.compute.device)
+        resources = runtime.gpu_resources(client)
+        futures = [shard_task.submit(shard, index, resources) for index, shard in enumerate(shards)]
+        for done, future in enumerate(as_completed(futures), start=1):
+            result = future.result(raise_on_failure=False)
+            if isinstance(result, BaseException):  # retries exhausted; the other shards go on
+                failures.append(f"{future.task_run_id}: {result!r}")
+            elif future.state.name == "Cached":
+                cache_hits += 1
+                images_from_cache += len(result)
+            else:
+                outcomes.extend(result)
+            update_progress_artifact(progress, 100.0 * done / len(shards))
+    _quarantine(catalog, params.survey, outcomes)
+    MaskStore(mask_store_root(catalog)).consolidate()
+    summary = _summarise(params.survey, jobs, shards, outcomes, cache_hits, images_from_cache, started)
+    _publish_table(summary)
+    logger.info("propagation of %s: %s", params.survey, summary.model_dump())
+    if failures:
+        raise RuntimeError(
+            f"{len(failures)} of {len(shards)} shards of {params.survey} failed after retries "
+            f"(finished images are stored; a rerun resumes): {failures[:3]}"
+        )
+    return summary
+
+
+def register_encoder_plugin(client: Any, shards: list[Shard], device: str) -> None:
+    """Every worker (also ones that join later) builds the encoder once for this configuration."""
+    if not shards:
+        return
+    name = shards[0].plugin_name
+    if client.run_on_scheduler(lambda dask_scheduler: name in dask_scheduler.worker_plugins):
+        return  # a long-lived cluster keeps the encoder from an earlier run
+    workers = max(1, len(client.scheduler_info(n_workers=-1).get("workers", {})))
+    threads = runtime.torch_threads_per_worker(workers) if runtime.active_plan_is_local() else None
+    client.register_plugin(EncoderPlugin(shards[0].config.engine, threads, device), name=name)
+
+
+def _summarise(survey, jobs, shards, outcomes, cache_hits, images_from_cache, started) -> PropagationSummary:
+    counts = Counter(o.status for o in outcomes)
+    computed = [o.seconds for o in outcomes if o.status == "computed"]
+    return PropagationSummary(
+        survey=survey,
+        images=len(jobs),
+        points=int(sum(len(j.rows) for j in jobs)),
+        shards=len(shards),
+        shard_cache_hits=cache_hits,
+        images_from_cache=images_from_cache,
+        computed=counts["computed"],
+        already_stored=counts["already_stored"],
+        quarantined=counts["quarantined"],
+        no_points=counts["no_points"],
+        seconds=time.perf_counter() - started,
+        engine_seconds_per_image=float(np.mean(computed)) if computed else 0.0,
+    )
+
+
+def _publish_table(summary: PropagationSummary) -> None:
+    masks_written = summary.computed
+    row = {
+        "survey": summary.survey,
+        "images": summary.images,
+        "points": summary.points,
+        "masks written": masks_written,
+        "from cache / already stored": summary.images_from_cache + summary.already_stored,
+        "quarantined": summary.quarantined,
+        "s/image (engine)": round(summary.engine_seconds_per_image, 3),
+        "s/image (wall)": round(summary.seconds / max(1, masks_written), 3) if masks_written else None,
+    }
+    create_table_artifact(
+        [row], key=f"survey-{_artifact_slug(summary.survey)}", description=f"Propagation of {summary.survey}"
+    )
+
+
+def _artifact_slug(text: str) -> str:
+    """Artifact keys allow lowercase letters, digits and dashes only."""
+    return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-") or "survey"

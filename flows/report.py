@@ -1,0 +1,135 @@
+"""The markdown report a person reads in the Prefect UI at the end of a run.
+
+Metrics of the trained model, the propagation counts per survey, and a few
+image | points | mask overlays (written as PNG under ``<storage root>/reports`` and embedded
+small in the artifact).
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+from typing import Any
+
+import numpy as np
+from prefect.artifacts import create_markdown_artifact
+
+from plas.catalog import Catalog
+
+OVERLAYS_PER_SURVEY = 2
+OVERLAY_WIDTH = 480
+
+
+def publish_run_report(
+    catalog: Catalog,
+    propagated: dict[str, Any],
+    stage_one: dict[str, Any | None],
+    evaluation: dict[str, Any] | None,
+) -> str:
+    """Create the run's markdown artifact and return its text."""
+    lines = ["# PLAS run report", "", "## Propagation", ""]
+    lines += ["| survey | images | points | masks written | from cache / stored | quarantined | s/image |",
+              "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for survey, summary in propagated.items():
+        s = summary.model_dump() if hasattr(summary, "model_dump") else summary
+        lines.append(
+            f"| {survey} | {s['images']} | {s['points']} | {s['computed']} | "
+            f"{s['images_from_cache'] + s['already_stored']} | {s['quarantined']} | "
+            f"{s['engine_seconds_per_image']:.3f} |"
+        )
+    lines += ["", "## Propagated masks against dense ground truth", ""]
+    lines += [_score_line(survey, score) for survey, score in stage_one.items() if score] or ["No survey has dense masks."]
+    lines += ["", "## Segmenter", ""]
+    lines += _metrics_lines(evaluation)
+    lines += ["", "## Overlays (image | points | mask)", ""]
+    for survey in propagated:
+        lines += _overlay_lines(catalog, survey)
+    markdown = "\n".join(lines)
+    create_markdown_artifact(markdown, key="plas-run-report", description="PLAS run: metrics and overlays")
+    return markdown
+
+
+def _score_line(survey: str, result: dict[str, Any]) -> str:
+    line = (
+        f"- **{survey}** ({result['ground_truth']}, {result['images']} images): "
+        f"PA {100 * result['pa']:.2f}, mPA {100 * result['mpa']:.2f}, mIoU {100 * result['miou']:.2f}"
+    )
+    per_class = result.get("per_class_iou", {})
+    if per_class:
+        line += "\n  - per-class IoU: " + ", ".join(f"{k} {100 * v:.1f}" for k, v in per_class.items())
+    return line
+
+
+def _metrics_lines(evaluation: dict[str, Any] | None) -> list[str]:
+    if not evaluation:
+        return ["Not trained in this run."]
+    lines = [_score_line(survey, result) for survey, result in evaluation.get("evaluations", {}).items()]
+    if evaluation.get("checkpoint"):
+        lines.append(f"- checkpoint: `{evaluation['checkpoint']}`")
+    return lines or ["No evaluation surveys."]
+
+
+def _overlay_lines(catalog: Catalog, survey: str) -> list[str]:
+    from plas.images import read_image, write_png
+    from plas.labels.labelset import LabelSet
+    from plas.labels.points import Points
+    from plas.report.overlay import overlay_panels, palette_for
+    from plas.store import parquet
+    from plas.store.masks import MaskStore
+
+    from flows.propagate import mask_store_root
+
+    root = catalog.storage.root
+    store = MaskStore(mask_store_root(catalog))
+    images = parquet.read_images(root, survey).sort_values("name")
+    points = parquet.read_points(root, survey)
+    labelset: LabelSet = parquet.read_labelset(root, survey)
+    palette = palette_for(labelset)
+    lines = []
+    shown = 0
+    for image in images.itertuples(index=False):
+        if shown == OVERLAYS_PER_SURVEY:
+            break
+        if not store.has(survey, image.image_id):
+            continue
+        mask, _ = store.read(survey, image.image_id)
+        pixels = read_image(image.uri, name=image.uri)
+        rows = points[points.image_id == image.image_id]
+        panel = overlay_panels(
+            pixels,
+            mask,
+            palette,
+            Points(
+                rows=rows["row"].to_numpy(np.int32),
+                cols=rows["column"].to_numpy(np.int32),
+                classes=rows["class_index"].to_numpy(np.int32),
+            ),
+        )
+        path = f"{root}/reports/{survey}/{image.name.rsplit('.', 1)[0]}_overlay.png"
+        _ensure_parent(path)
+        write_png(path, panel)
+        lines.append(f"**{survey} / {image.name}** (`{path}`)")
+        lines.append("")
+        lines.append(f"![{image.name}](data:image/png;base64,{_small_png_base64(panel)})")
+        lines.append("")
+        shown += 1
+    return lines
+
+
+def _ensure_parent(path: str) -> None:
+    import fsspec
+
+    fs, local = fsspec.core.url_to_fs(path)
+    fs.makedirs(local.rsplit("/", 1)[0], exist_ok=True)
+
+
+def _small_png_base64(panel: np.ndarray) -> str:
+    from PIL import Image
+
+    picture = Image.fromarray(panel)
+    scale = OVERLAY_WIDTH / picture.width
+    if scale < 1:
+        picture = picture.resize((OVERLAY_WIDTH, max(1, round(picture.height * scale))))
+    buffer = io.BytesIO()
+    picture.save(buffer, format="PNG", optimize=True)
+    return base64.b64encode(buffer.getvalue()).decode()

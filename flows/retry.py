@@ -1,0 +1,28 @@
+"""Which failures are worth retrying: transient infrastructure faults, not bad input."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from distributed import KilledWorker
+from distributed.comm.core import CommClosedError
+
+TRANSIENT = (OSError, KilledWorker, CommClosedError, TimeoutError, ConnectionError)
+
+
+def is_transient_error(error: BaseException | None) -> bool:
+    """I/O errors, a lost worker, a dropped connection, CUDA out of memory."""
+    if error is None:
+        return False
+    if isinstance(error, TRANSIENT):
+        return True
+    return type(error).__name__ == "OutOfMemoryError"  # torch.cuda.OutOfMemoryError
+
+
+def is_transient(task: Any, task_run: Any, state: Any) -> bool:
+    """Prefect ``retry_condition_fn``: retry a failed task only for a transient fault."""
+    try:
+        state.result()
+    except BaseException as error:  # the task's own exception is re-raised here
+        return is_transient_error(error)
+    return False

@@ -1,0 +1,184 @@
+"""The one place that decides where flows run and where their cached results live.
+
+* Prefect: with ``PREFECT_API_URL`` set, runs report to that server; without it, Prefect runs
+  embedded (a temporary local server under ``PREFECT_HOME``), so ``plas run`` needs no setup.
+* Dask: a scheduler address (``PLAS_DASK_SCHEDULER``, else the catalog's
+  ``compute.scheduler_address``) connects to an existing cluster (dask-cuda, dask-jobqueue,
+  dask-kubernetes: see ``deploy/``); otherwise a ``LocalCUDACluster`` with one worker per GPU
+  when GPUs and dask-cuda are present, else a ``LocalCluster`` of worker processes sized from
+  the catalog or the CPU count.
+* Result storage: ``PLAS_RESULT_STORAGE`` or ``<storage root>/prefect-results``, a local
+  folder or any fsspec URL.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import logging
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from distributed import Client
+
+SCHEDULER_ENV = "PLAS_DASK_SCHEDULER"
+RESULT_STORAGE_ENV = "PLAS_RESULT_STORAGE"
+GPU_RESOURCE = "GPU"
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ClusterPlan:
+    """Which Dask cluster a run uses, decided from the catalog and the environment."""
+
+    kind: Literal["address", "local", "local-cuda"]
+    address: str | None = None
+    n_workers: int = 1
+    threads_per_worker: int = 1
+
+
+def available_cpus() -> int:
+    """CPUs this process may use (respects affinity masks and container CPU sets)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def local_gpu_count() -> int:
+    """GPUs visible here; 0 without CUDA."""
+    import torch
+
+    return torch.cuda.device_count() if torch.cuda.is_available() else 0
+
+
+def _dask_cuda_installed() -> bool:
+    return importlib.util.find_spec("dask_cuda") is not None
+
+
+def plan_cluster(scheduler_address: str | None, n_workers: int | None) -> ClusterPlan:
+    """Choose the cluster: an explicit address wins, then local GPUs, then local CPUs."""
+    address = os.environ.get(SCHEDULER_ENV) or scheduler_address
+    if address:
+        return ClusterPlan(kind="address", address=address)
+    gpus = local_gpu_count()
+    if gpus and _dask_cuda_installed():
+        return ClusterPlan(kind="local-cuda", n_workers=n_workers or gpus)
+    cpus = available_cpus()
+    workers = n_workers or cpus
+    return ClusterPlan(kind="local", n_workers=workers, threads_per_worker=1)
+
+
+def torch_threads_per_worker(n_workers: int) -> int:
+    """Intra-op threads for each local worker so that workers do not oversubscribe the CPUs."""
+    return max(1, available_cpus() // max(1, n_workers))
+
+
+_active_clients: list[tuple[Client, ClusterPlan]] = []
+
+
+@contextmanager
+def dask_client(scheduler_address: str | None = None, n_workers: int | None = None) -> Iterator[Client]:
+    """A Dask client for the planned cluster; nested calls (sub-flows) reuse the outer one."""
+    if _active_clients:
+        yield _active_clients[-1][0]
+        return
+    plan = plan_cluster(scheduler_address, n_workers)
+    log.info("Dask cluster: %s", plan)
+    cluster: Any = None
+    if plan.kind == "address":
+        client = Client(plan.address)
+    elif plan.kind == "local-cuda":
+        from dask_cuda import LocalCUDACluster
+
+        cluster = LocalCUDACluster(
+            n_workers=plan.n_workers, resources={GPU_RESOURCE: 1}, dashboard_address=None
+        )
+        client = Client(cluster)
+    else:
+        from distributed import LocalCluster
+
+        threads = torch_threads_per_worker(plan.n_workers)
+        cluster = LocalCluster(
+            n_workers=plan.n_workers,
+            threads_per_worker=plan.threads_per_worker,
+            processes=True,
+            dashboard_address=None,
+            env={"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)},
+        )
+        client = Client(cluster)
+    _active_clients.append((client, plan))
+    try:
+        yield client
+    finally:
+        _active_clients.pop()
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def active_client() -> Client | None:
+    """The client opened by the outermost :func:`dask_client`, if any."""
+    return _active_clients[-1][0] if _active_clients else None
+
+
+def active_plan_is_local() -> bool:
+    """True when this process started the cluster on this machine (so it may size threads)."""
+    return bool(_active_clients) and _active_clients[-1][1].kind != "address"
+
+
+def gpu_resources(client: Client) -> dict[str, float] | None:
+    """``{"GPU": 1}`` when the cluster's workers advertise GPUs, else None (CPU cluster)."""
+    workers = client.scheduler_info(n_workers=-1).get("workers", {})
+    has_gpu = any(GPU_RESOURCE in info.get("resources", {}) for info in workers.values())
+    return {GPU_RESOURCE: 1} if has_gpu else None
+
+
+def worker_slots(client: Client) -> int:
+    """How many Dask tasks the cluster runs at once (threads over all workers)."""
+    workers = client.scheduler_info(n_workers=-1).get("workers", {})
+    return max(1, sum(int(info.get("nthreads", 1)) for info in workers.values()))
+
+
+def _is_url(location: str) -> bool:
+    return "://" in location and not location.startswith("file://")
+
+
+def result_storage_location(storage_root: str) -> str:
+    """Where Prefect keeps cached task results: the override, else under the storage root."""
+    override = os.environ.get(RESULT_STORAGE_ENV)
+    if override:
+        return override
+    return storage_root.rstrip("/") + "/prefect-results"
+
+
+def result_storage(storage_root: str) -> Path | Any:
+    """Prefect result storage for this run: a local folder, or a saved fsspec-backed block.
+
+    Prefect only accepts server-side-saved blocks, so a URL becomes a ``RemoteFileSystem`` block
+    saved under a name derived from the URL (idempotent).
+    """
+    location = result_storage_location(storage_root)
+    if not _is_url(location):
+        path = Path(location.removeprefix("file://")).expanduser().resolve()
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+    from prefect.filesystems import RemoteFileSystem
+
+    block = RemoteFileSystem(basepath=location)
+    name = "plas-results-" + hashlib.sha256(location.encode()).hexdigest()[:12]
+    block.save(name, overwrite=True)
+    return RemoteFileSystem.load(name)
+
+
+def prefect_mode() -> str:
+    """'server at URL' or 'embedded', for logs and the run summary."""
+    from prefect.settings import PREFECT_API_URL
+
+    url = PREFECT_API_URL.value()
+    return f"server at {url}" if url else "embedded"

@@ -1,0 +1,287 @@
+"""Flows on a real Dask cluster and a real (test-harness) Prefect server, on SUIM scenes.
+
+One LocalCluster of two worker processes serves the whole module (the flows reach it through
+PLAS_DASK_SCHEDULER, the same switch an operator uses for a real cluster). Propagation is kept
+cheap (single member, 10 steps, optimised at 160 px) so the tests measure orchestration, not the engine.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from distributed import Client, LocalCluster
+
+from flows import runtime
+from flows.params import PropagateParams
+from flows.propagate import propagate_survey
+from plas.catalog import load_catalog
+from plas.store import parquet
+from plas.store.masks import MaskStore
+
+SURVEY = "suim-mini"
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def prefect_api():
+    from prefect.settings import PREFECT_API_URL
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=180):
+        yield PREFECT_API_URL.value()
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    with LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+        env={"OMP_NUM_THREADS": "1"},
+    ) as local, Client(local) as client:
+        yield local, client
+
+
+@pytest.fixture
+def scheduler(cluster, monkeypatch):
+    local, client = cluster
+    monkeypatch.setenv(runtime.SCHEDULER_ENV, local.scheduler_address)
+    client.wait_for_workers(2, timeout=120)
+    return client
+
+
+# SUIM colour codes (R, G, B) in class order; edges are anti-aliased, ingest thresholds at 128.
+SUIM_CODES = ("BW", "HD", "PF", "WR", "RO", "RI", "FV", "SR")
+SUIM_PALETTE = ((0, 0, 0), (0, 0, 255), (0, 255, 0), (0, 255, 255),
+                (255, 0, 0), (255, 0, 255), (255, 255, 0), (255, 255, 255))
+
+
+def suim_names(suim_dir: Path) -> list[str]:
+    return sorted(p.stem for p in (suim_dir / "images").glob("*.jpg"))
+
+
+def add_images(folder: Path, suim_dir: Path, stems: list[str]) -> None:
+    """Copy SUIM images and masks into the survey folder (so a test can grow its archive)."""
+    for sub, suffix in (("images", ".jpg"), ("masks", ".bmp")):
+        (folder / sub).mkdir(parents=True, exist_ok=True)
+        for stem in stems:
+            shutil.copy(suim_dir / sub / f"{stem}{suffix}", folder / sub / f"{stem}{suffix}")
+
+
+def write_catalog(folder: Path, suim_dir: Path, n_images: int, *, points: int = 60, n_workers: int = 2) -> Path:
+    """A catalog over the first ``n_images`` SUIM scenes with a cheap propagation config."""
+    add_images(folder, suim_dir, suim_names(suim_dir)[:n_images])
+    path = folder / "catalog.yaml"
+    path.write_text(
+        textwrap.dedent(
+            f"""\
+            storage: {{root: ./var}}
+            surveys:
+              - id: {SURVEY}
+                images: images
+                masks: {{format: colour, path: masks, palette: {[list(c) for c in SUIM_PALETTE]}}}
+                sample_points: {{n: {points}, seed: 0}}
+                labelset: {{format: list, labels: {list(SUIM_CODES)}}}
+            propagation:
+              ensemble: false
+              engine: {{max_side: 160, max_steps: 10}}
+            compute: {{n_workers: {n_workers}, batch_size: 2}}
+            """
+        )
+    )
+    return path
+
+
+def ingest(catalog_path: Path) -> None:
+    from plas.ingest import ingest_survey
+
+    ingest_survey(load_catalog(catalog_path), SURVEY)
+
+
+def stored(catalog_path: Path) -> dict[str, str]:
+    """image id -> written_at of every complete mask of the survey."""
+    store = MaskStore(load_catalog(catalog_path).storage.root)
+    ids = parquet.read_images(load_catalog(catalog_path).storage.root, SURVEY)["image_id"]
+    return {i: store.attrs(SURVEY, i)["written_at"] for i in ids if store.has(SURVEY, i)}
+
+
+def assert_one_intact_mask_per_image(catalog_path: Path) -> None:
+    root = load_catalog(catalog_path).storage.root
+    images = parquet.read_images(root, SURVEY)
+    store = MaskStore(root)
+    index = store.index(kind="propagated", survey=SURVEY)
+    assert sorted(index["image_id"]) == sorted(images["image_id"])  # one entry each
+    for image in images.itertuples(index=False):
+        mask, agreement = store.read(SURVEY, image.image_id)
+        assert mask.shape == (image.height, image.width)
+        assert agreement is not None and agreement.shape == mask.shape
+        labelled = mask[mask != 255]
+        assert labelled.size > 0.5 * mask.size and labelled.max() < len(SUIM_CODES)
+
+
+def test_second_run_is_all_cache_hits_and_growth_recomputes_only_new(tmp_path, suim_dir, prefect_api, scheduler):
+    catalog = write_catalog(tmp_path, suim_dir, n_images=4)
+    ingest(catalog)
+    params = PropagateParams(catalog=str(catalog), survey=SURVEY)
+
+    first = propagate_survey(params)
+    assert (first.images, first.shards, first.computed, first.shard_cache_hits) == (4, 2, 4, 0)
+    written = stored(catalog)
+    assert len(written) == 4
+
+    second = propagate_survey(params)
+    assert second.shard_cache_hits == second.shards == 2
+    assert second.images_from_cache == 4 and second.computed == 0
+    assert stored(catalog) == written  # nothing rewritten
+
+    # A grown archive: shard boundaries move, yet only the new image is propagated.
+    add_images(tmp_path, suim_dir, suim_names(suim_dir)[4:5])
+    ingest(catalog)
+    grown = propagate_survey(params)
+    assert grown.images == 5 and grown.computed == 1
+    assert grown.already_stored + grown.images_from_cache == 4
+    after = stored(catalog)
+    assert {k: after[k] for k in written} == written
+    assert_one_intact_mask_per_image(catalog)
+
+
+def test_killed_dask_worker_mid_propagation(tmp_path, suim_dir, prefect_api, scheduler):
+    catalog = write_catalog(tmp_path, suim_dir, n_images=4)
+    ingest(catalog)
+    killed: list[int] = []
+
+    def kill_a_busy_worker() -> None:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not killed:
+            busy = [w for w, keys in scheduler.processing().items() if any("propagate_shard" in str(k) for k in keys)]
+            if busy:
+                pid = scheduler.run(os.getpid, workers=[busy[0]])[busy[0]]
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_a_busy_worker, daemon=True)
+    killer.start()
+    summary = propagate_survey(PropagateParams(catalog=str(catalog), survey=SURVEY, batch_size=1))
+    killer.join(timeout=5)
+    assert killed, "no worker was busy with propagation to kill"
+    assert summary.images == 4 and summary.quarantined == 0
+    assert summary.computed + summary.already_stored == 4
+    assert_one_intact_mask_per_image(catalog)
+
+
+def wait_until_idle(client: Client, timeout_s: float = 120) -> None:
+    """Until the scheduler holds no tasks and no worker thread is executing one, twice in a row."""
+    deadline, quiet = time.monotonic() + timeout_s, 0
+    while quiet < 2:
+        assert time.monotonic() < deadline, "the Dask cluster did not go idle"
+        tasks = client.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks))
+        executing = sum(client.run(lambda dask_worker: dask_worker.state.executing_count).values())
+        quiet = quiet + 1 if tasks == 0 and executing == 0 else 0
+        time.sleep(0.5)
+
+
+INTERRUPTED_RUN = """
+import sys
+from flows.params import PropagateParams
+from flows.propagate import propagate_survey
+propagate_survey(PropagateParams(catalog=sys.argv[1], survey=sys.argv[2], batch_size=1))
+"""
+
+
+def test_interrupted_run_recomputes_only_unfinished_images(tmp_path, suim_dir, prefect_api, scheduler):
+    total = 8
+    catalog = write_catalog(tmp_path, suim_dir, n_images=total)
+    ingest(catalog)
+    env = {**os.environ, "PREFECT_API_URL": prefect_api}
+    run = subprocess.Popen(
+        [sys.executable, "-c", INTERRUPTED_RUN, str(catalog), SURVEY],
+        cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 240
+        while len(stored(catalog)) < 2:
+            assert run.poll() is None, "the flow run ended before it could be interrupted"
+            assert time.monotonic() < deadline, "no masks written by the flow run"
+            time.sleep(0.05)
+    finally:
+        os.killpg(run.pid, signal.SIGKILL)
+        run.wait(timeout=30)
+    wait_until_idle(scheduler)  # shards already running when the flow died finish their writes
+    finished = stored(catalog)
+    assert 2 <= len(finished) < total
+
+    rerun = propagate_survey(PropagateParams(catalog=str(catalog), survey=SURVEY, batch_size=1))
+    assert rerun.computed == total - len(finished)
+    assert rerun.already_stored + rerun.images_from_cache == len(finished)
+    after = stored(catalog)
+    assert {k: after[k] for k in finished} == finished  # finished masks untouched
+    assert_one_intact_mask_per_image(catalog)
+
+
+def test_bad_image_is_quarantined_not_retried(tmp_path, suim_dir, prefect_api, scheduler):
+    catalog = write_catalog(tmp_path, suim_dir, n_images=2)
+    ingest(catalog)
+    root = load_catalog(catalog).storage.root
+    images = parquet.read_images(root, SURVEY).sort_values("name")
+    broken = images.iloc[0]
+    Path(broken.uri.removeprefix("file://")).write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    summary = propagate_survey(PropagateParams(catalog=str(catalog), survey=SURVEY))
+    assert (summary.quarantined, summary.computed) == (1, 1)
+    quarantine = parquet.read_quarantine(root, SURVEY)
+    assert broken["name"] in set(quarantine["item"])
+    assert not MaskStore(root).has(SURVEY, broken.image_id)
+
+
+def test_cluster_plan_follows_environment(monkeypatch):
+    monkeypatch.setenv(runtime.SCHEDULER_ENV, "tcp://10.0.0.5:8786")
+    assert runtime.plan_cluster(None, None) == runtime.ClusterPlan(kind="address", address="tcp://10.0.0.5:8786")
+    monkeypatch.delenv(runtime.SCHEDULER_ENV)
+    assert runtime.plan_cluster("tcp://catalog:8786", 3).address == "tcp://catalog:8786"
+    local = runtime.plan_cluster(None, 3)
+    assert local.kind in {"local", "local-cuda"} and local.n_workers == 3
+
+
+def test_result_storage_local_default_and_url(tmp_path, monkeypatch, prefect_api):
+    monkeypatch.delenv(runtime.RESULT_STORAGE_ENV, raising=False)
+    assert runtime.result_storage(str(tmp_path)) == (tmp_path / "prefect-results").resolve()
+    monkeypatch.setenv(runtime.RESULT_STORAGE_ENV, "memory://plas-results")
+    block = runtime.result_storage(str(tmp_path))
+    assert block.basepath == "memory://plas-results"
+    assert block._block_document_id is not None  # saved server-side, as Prefect requires
+    block.write_path("probe", b"cached")
+    assert block.read_path("probe") == b"cached"
+
+
+def test_plas_run_is_registered_through_the_entry_point():
+    from plas.cli import build_parser
+
+    args = build_parser().parse_args(["run", "catalog.yaml", "--survey", "demo", "--no-train"])
+    assert args.surveys == ["demo"] and args.no_train and args.handler.__module__ == "flows.cli"
+
+
+def test_transient_faults_are_retried_and_bad_input_is_not():
+    from distributed import KilledWorker
+
+    from flows.retry import is_transient_error
+
+    assert is_transient_error(OSError("disk hiccup"))
+    assert is_transient_error(KilledWorker("propagate_shard-1", "tcp://w", None))
+    assert not is_transient_error(ValueError("point outside the image"))
+
+
+def test_benchmark_flow_writes_outputs(tmp_path, suim_dir, prefect_api):
+    from flows.benchmark import BenchmarkParams, benchmark_methods
+
+    catalog = write_catalog(tmp_path, suim_dir, n_images=2)
+    outcome = benchmark_methods(BenchmarkParams(catalog=str(catalog), survey=SURVEY, methods=["nearest"], points=[10, 25]))
+    assert [(r["method"], r["points_per_image"]) for r in outcome["rows"]] == [("nearest", 10), ("nearest", 25)]
+    assert all(0 <= r["miou"] <= 1 for r in outcome["rows"])
+    assert all(Path(path).is_file() for path in outcome["files"].values())
