@@ -17,8 +17,12 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
 	touch $@
 
+# Prefect keeps its run history here unless PREFECT_HOME is already set.
+PREFECT_HOME ?= $(CURDIR)/var/prefect
+
 demo: install
-	PREFECT_HOME=$${PREFECT_HOME:-$(CURDIR)/var/prefect} $(BIN)/plas run catalog.yaml
+	mkdir -p "$(PREFECT_HOME)"
+	PREFECT_HOME="$(PREFECT_HOME)" $(BIN)/plas run catalog.yaml
 
 test: install
 	$(BIN)/python -m pytest

@@ -48,7 +48,7 @@ def _scores(result: dict) -> str:
 
 def summary_lines(result: dict) -> list[str]:
     """The numbers a person wants at the end of a run: masks, cache hits and metrics."""
-    lines = ["", "PLAS run finished"]
+    lines = ["", "PLAS run finished", f"  outputs under {result['storage_root']}"]
     for survey, s in result["propagation"].items():
         lines.append(
             f"  {survey}: {s['images']} images, {s['computed']} masks written, "

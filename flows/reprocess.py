@@ -44,6 +44,7 @@ def reprocess_archive(params: ReprocessParams) -> dict[str, Any]:
         evaluation = train_and_evaluate(TrainParams(catalog=params.catalog))
     publish_run_report(catalog, propagated, stage_one, evaluation)
     return {
+        "storage_root": catalog.storage.root,
         "ingest": ingested,
         "propagation": {k: v.model_dump() for k, v in propagated.items()},
         "propagation_scores": stage_one,

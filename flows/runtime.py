@@ -91,6 +91,9 @@ def dask_client(scheduler_address: str | None = None, n_workers: int | None = No
     plan = plan_cluster(scheduler_address, n_workers)
     log.info("Dask cluster: %s", plan)
     cluster: Any = None
+    # Dask's own INFO lines (workers joining, comms closing) drown the run's progress for a
+    # person watching a terminal; warnings and errors still show.
+    logging.getLogger("distributed").setLevel(logging.WARNING)
     if plan.kind == "address":
         client = Client(plan.address)
     elif plan.kind == "local-cuda":
