@@ -21,7 +21,7 @@ from plas.engine.features import (
     standardise,
 )
 from plas.engine.grid import grid_for
-from plas.engine.propagate import segment_means
+from plas.engine.propagate import segment_centroids, segment_classes, segment_means
 from plas.engine.superpixels import (
     PointFeatures,
     feature_scale,
@@ -197,6 +197,16 @@ def test_best_iterate_is_a_copy_not_the_last_step():
     assert not torch.equal(moving[0], start)
 
 
+
+def test_final_iterate_competes_for_the_lowest_loss():
+    # One step: the loop evaluates only the start; the iterate after the update is scored on one
+    # more draw and, being better, is returned (a selection among evaluated iterates only would
+    # give back the initial grid).
+    one_step = QUICK.model_copy(update={"max_steps": 1, "learning_rate": 0.01})
+    best, start = _optimise(PAPER_ENSEMBLE[:1], engine=one_step)
+    assert not torch.equal(best[0], start)
+    assert (best[0] - start).abs().max() <= 0.01 + 1e-6  # one Adam step of size lr
+
 def test_a_point_at_the_origin_counts_in_the_conflict_loss():
     grid = grid_for(10, 10, 4)
     features = _features(10, 10)
@@ -251,6 +261,32 @@ def test_segment_means_at_full_and_processing_resolution():
     for s in range(4):
         torch.testing.assert_close(up[s], nearest[segments == s].mean(0))
 
+
+
+def test_segment_centroids_are_mean_positions_in_cell_units():
+    grid = grid_for(6, 8, 4)
+    segments = torch.randint(0, 3, (6 * 8,))
+    source = FullResolutionFeatures(torch.rand(48, 2), grid, 6, 8)
+    centroids = segment_centroids(segments, 3, source)
+    xy = pixel_xy(grid, "cpu")
+    for s in range(3):
+        torch.testing.assert_close(centroids[s], xy[segments == s].mean(0))
+
+
+@pytest.mark.parametrize(("sigma_xy", "expected"), [(0.631, 0), (1e6, 1)])
+def test_unlabelled_segment_takes_the_most_similar_by_the_membership_kernel(sigma_xy, expected):
+    """Left (class 0, T = 0) is next to the unlabelled middle (T = 0.6); right (class 1, T = 1)
+    is nearer in T but far away. Position and feature together (the member's kernel) give the
+    neighbour's class; with position weightless it is the authors' T-only rule (class 1)."""
+    height, width = 4, 30
+    segments = np.zeros((height, width), dtype=np.int32)
+    segments[:, 10:13] = 1
+    segments[:, 13:] = 2
+    t = torch.tensor([0.0, 0.6, 1.0])[torch.from_numpy(segments.ravel()).long()][:, None]
+    source = FullResolutionFeatures(t, grid_for(height, width, 100), height, width)
+    points = np.array([1 * width + 2, 2 * width + 25])
+    classes = segment_classes(segments, points, np.array([0, 1]), source, None, sigma_xy, 0.5534)
+    assert classes.tolist() == [0, expected, 1]
 
 # --- connectivity -------------------------------------------------------------------------
 

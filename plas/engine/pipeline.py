@@ -201,8 +201,16 @@ def _propagate_batch(
         fallback = engine.fallback_class
         masks = np.stack(
             [
-                segment_classes(m, flat_points, image_points.classes, source, fallback)[m]
-                for m in segments
+                segment_classes(
+                    m,
+                    flat_points,
+                    image_points.classes,
+                    source,
+                    fallback,
+                    member.sigma_xy,
+                    member.sigma_feature,
+                )[m]
+                for m, member in zip(segments, members, strict=True)
             ]
         )  # [M, H, W]
         lap("propagate")

@@ -175,7 +175,9 @@ def optimise_centres(
 
     Each member starts from its own copy of the grid initialisation and draws its own pixels
     each step from a generator seeded by the image's seed, so a result depends on neither the
-    batch it ran in nor the other members. The best iterate is a copy, taken before the update.
+    batch it ran in nor the other members. The best iterate is a copy, taken before the update;
+    the final iterate (after the last update, which no step evaluated) is scored on one more
+    draw and competes too, so the lowest-loss iterate is chosen among all of them.
     """
     batch, num_pixels, _ = features.shape
     num_members = len(members)
@@ -196,6 +198,7 @@ def optimise_centres(
     plateau = _Plateau(problems, config, device)
     best = centres.clone()
     best_loss = torch.full((problems,), float("inf"), device=device)
+    evaluated = torch.zeros(problems, dtype=torch.long, device=device)  # draws used so far
     for step in range(1, config.max_steps + 1):
         active = torch.nonzero(~plateau.stopped).squeeze(1)  # [A]
         if active.numel() == 0:
@@ -205,12 +208,8 @@ def optimise_centres(
             centres[:, :, 1].clamp_(0, y_max)
         live = centres[active]  # [A, K, D], a copy
         images = image_of[active]
-        pixels = draws[active, step - 1]  # [A, P]
-        flat = (images[:, None] * num_pixels + pixels).reshape(-1)
-        pixel_t = flat_features.index_select(0, flat).view(*pixels.shape, -1)
-        pixel_features = torch.cat((xy[pixels], pixel_t), dim=-1)  # [A, P, D]
         loss, _, _, gradient = loss_and_gradient(
-            pixel_features,
+            _drawn_features(xy, flat_features, images, draws[active, step - 1], num_pixels),
             point_features[images],
             points.conflicts[images],
             points.counts[images],
@@ -224,20 +223,49 @@ def optimise_centres(
         best_loss[active] = torch.minimum(best_loss[active], loss)
         centres[active] = adam.step(active, live, gradient, plateau.lr[active])
         plateau.step(active, loss)
+        evaluated[active] = step
+    all_problems = torch.arange(problems, device=device)
+    final_loss = loss_and_gradient(
+        _drawn_features(xy, flat_features, image_of, draws[all_problems, evaluated], num_pixels),
+        point_features[image_of],
+        points.conflicts[image_of],
+        points.counts[image_of],
+        centres,
+        sigma_xy,
+        sigma_t,
+        weight,
+    )[0]
+    final_is_best = final_loss < best_loss
+    best[final_is_best] = centres[final_is_best]
     return best.reshape(batch, num_members, *best.shape[1:])
+
+
+def _drawn_features(
+    xy: torch.Tensor,
+    flat_features: torch.Tensor,
+    images: torch.Tensor,
+    pixels: torch.Tensor,
+    num_pixels: int,
+) -> torch.Tensor:
+    """[X, Y, T] of the drawn ``pixels [A, P]`` of each problem's image ``images [A]``, from
+    ``xy [N, 2]`` and ``flat_features [B * N, C_T]``: float [A, P, D]."""
+    flat = (images[:, None] * num_pixels + pixels).reshape(-1)
+    pixel_t = flat_features.index_select(0, flat).view(*pixels.shape, -1)
+    return torch.cat((xy[pixels], pixel_t), dim=-1)
 
 
 def _pixel_draws(
     seeds: list[int], num_members: int, config: EngineConfig, num_pixels: int
 ) -> torch.Tensor:
-    """Pixel indices for every member and step, int64 [B * M, steps, P], drawn uniformly (with
-    replacement, which at 3000 of ~300k pixels differs from the authors' randperm by ~0.5 %
-    repeats and lets a tiny image use the same code) from a CPU generator per image."""
+    """Pixel indices for every member and step, int64 [B * M, steps + 1, P] (one more draw
+    scores the final iterate), drawn uniformly (with replacement, which at 3000 of ~300k pixels
+    differs from the authors' randperm by ~0.5 % repeats and lets a tiny image use the same
+    code) from a CPU generator per image."""
     per_step = min(config.pixels_per_step, num_pixels)
     draws = []
     for seed in seeds:
         generator = torch.Generator().manual_seed(seed)
-        shape = (num_members, config.max_steps, per_step)
+        shape = (num_members, config.max_steps + 1, per_step)
         draws.append(torch.randint(num_pixels, shape, generator=generator))
     return torch.cat(draws)
 
