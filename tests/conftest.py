@@ -51,3 +51,15 @@ def moorea_dir() -> Path:
 def suim_dir() -> Path:
     """SUIM samples: images/ (JPEG), masks/ (RGB colour-coded BMP)."""
     return _require("suim")
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Run a module's torch work on one thread: on a shared 2-core machine, OpenMP threads
+    waiting on each other run small engine problems many times slower than one thread."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

@@ -30,14 +30,7 @@ SIZE = (138, 92)  # a tenth of the 1380x920 tiles: small enough for CI, still re
 POINTS_PER_IMAGE = 60
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """CI shares two cores between jobs; torch's OpenMP threads waiting on each other there run
-    the engine 10-25x slower than one thread does."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

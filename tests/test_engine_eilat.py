@@ -2,7 +2,7 @@
 
 Three tiles from three source photos, downscaled to 345x230 (a quarter of the tiles' side, to keep
 CI fast) with 100 points each (about the density of 300 points at 690x460, the benchmark setting).
-Measured with the default settings: mIoU 0.535 (PA 0.82), against 0.461 for "every pixel takes
+Measured with the default settings: mIoU 0.555 (PA 0.82), against 0.461 for "every pixel takes
 its nearest point" and 0.122 for "every pixel is the majority point class". A broken engine
 (wrong losses, shuffled classes, lost points, a collapsed assignment) falls below the floor or
 below the nearest-point baseline.
@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from PIL import Image
 from scipy import ndimage
 
@@ -32,14 +31,7 @@ MIOU_FLOOR = 0.50
 MIN_GAIN_OVER_MAJORITY = 0.25
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """CI shares two cores between jobs; torch's OpenMP threads waiting on each other there run
-    the engine 10-25x slower than one thread does."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -10,14 +10,7 @@ import torch
 from plas.config import EngineConfig, MemberConfig
 from plas.engine.superpixels import _Adam, _Plateau, loss_and_gradient
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """CI shares two cores between jobs, where OpenMP threads waiting on each other run these
-    small problems many times slower than one thread does."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(autouse=True)

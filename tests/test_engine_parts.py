@@ -30,14 +30,7 @@ from plas.engine.superpixels import (
     optimise_centres,
 )
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """CI shares two cores between jobs, where OpenMP threads waiting on each other run these
-    small problems many times slower than one thread does."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 QUICK = EngineConfig(max_steps=12)

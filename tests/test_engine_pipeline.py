@@ -37,14 +37,7 @@ def sampled(truth: np.ndarray, n: int, seed: int = 0) -> Points:
     return Points(rows, cols, truth[rows, cols])
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """CI shares two cores between jobs, where OpenMP threads waiting on each other run these
-    small problems many times slower than one thread does."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
