@@ -92,13 +92,23 @@ class EncoderPlugin(WorkerPlugin):
 
         from plas.engine.features import build_encoder
 
-        if self.torch_threads:
-            torch.set_num_threads(self.torch_threads)
         if self.requested_device == "auto":
             self.device = "cuda" if torch.cuda.is_available() else "cpu"
         else:
             self.device = self.requested_device
         self.encoder = build_encoder(self.engine, self.device)
+
+    def claim_threads(self) -> None:
+        """Give the calling task thread its share of CPU threads.
+
+        torch's intra-op thread count is per OS thread, and a Dask task runs in an executor
+        thread that starts with one, whatever OMP_NUM_THREADS says; so it is set where the
+        engine runs, not in ``setup``.
+        """
+        import torch
+
+        if self.torch_threads and torch.get_num_threads() != self.torch_threads:
+            torch.set_num_threads(self.torch_threads)
 
 
 def _plugin(shard: Shard) -> EncoderPlugin:
@@ -156,6 +166,7 @@ def propagate_shard(shard: Shard) -> list[ImageOutcome]:
     if not pending:
         return outcomes
     plugin = _plugin(shard)
+    plugin.claim_threads()
     try:
         outcomes += _propagate_and_store(store, shard, pending, plugin)
     except ValueError:  # the engine rejected some input: find which, quarantine it, keep the rest
