@@ -88,13 +88,6 @@ def engine_alone(catalog_path: Path, batch_size: int) -> float:
     return (time.perf_counter() - started) / len(arrays)
 
 
-def _set_torch_threads(threads: int) -> int:
-    import torch
-
-    torch.set_num_threads(threads)
-    return threads
-
-
 def through_flow(catalog_path: Path, warm_catalog: Path, workers: int) -> tuple[float, float]:
     """(wall seconds per image, engine seconds per image measured on the workers)."""
     from distributed import Client, LocalCluster
@@ -110,7 +103,6 @@ def through_flow(catalog_path: Path, warm_catalog: Path, workers: int) -> tuple[
     ) as cluster, Client(cluster) as client:
         os.environ[runtime.SCHEDULER_ENV] = cluster.scheduler_address
         propagate_survey(PropagateParams(catalog=str(warm_catalog), survey=SURVEY, refresh_cache=True))
-        client.run(_set_torch_threads, threads)  # Dask starts workers with one thread each
         started = time.perf_counter()
         summary = propagate_survey(PropagateParams(catalog=str(catalog_path), survey=SURVEY, refresh_cache=True))
         wall = time.perf_counter() - started

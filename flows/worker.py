@@ -8,6 +8,7 @@ pixels and masks never pass through the flow process. Each worker builds the enc
 from __future__ import annotations
 
 import hashlib
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -103,12 +104,14 @@ class EncoderPlugin(WorkerPlugin):
 
         torch's intra-op thread count is per OS thread, and a Dask task runs in an executor
         thread that starts with one, whatever OMP_NUM_THREADS says; so it is set where the
-        engine runs, not in ``setup``.
+        engine runs, not in ``setup``. Without an explicit share (a cluster this process did not
+        start), the worker's OMP_NUM_THREADS is honoured.
         """
         import torch
 
-        if self.torch_threads and torch.get_num_threads() != self.torch_threads:
-            torch.set_num_threads(self.torch_threads)
+        threads = self.torch_threads or int(os.environ.get("OMP_NUM_THREADS", "0") or 0)
+        if threads and torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
 
 
 def _plugin(shard: Shard) -> EncoderPlugin:
