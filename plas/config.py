@@ -66,6 +66,28 @@ class EngineConfig(Strict):
         le=254,
         description="class for superpixels without points; None = most similar labelled one",
     )
+    density: Literal["auto", "fixed"] = Field(
+        "auto",
+        description="'auto': the members' conflict weights follow the points per image "
+        "(plas.engine.density); 'fixed': the weights as configured, at every density",
+    )
+    unlabelled_rule: Literal["similarity", "features", "survey"] = Field(
+        "similarity",
+        description="how a segment without points picks its class: 'similarity', the most "
+        "similar labelled segment by the membership kernel on [X, T]; 'features', the nearest "
+        "labelled segment by T alone (the authors' code); 'survey', that kernel's class evidence "
+        "combined with a classifier fitted on every labelled point of the survey",
+    )
+    survey_weight: float = Field(
+        0.5, ge=0, description="'survey' rule: weight of the survey classifier's log-probability"
+    )
+    survey_floor: float = Field(
+        1e-3,
+        gt=0,
+        lt=1,
+        description="'survey' rule: in-image probability given to a class no labelled segment of "
+        "the image has, so the classifier can name classes the image's points missed",
+    )
     max_side: int | None = Field(
         None, ge=16, description="optimise on an image downscaled to this longest side"
     )

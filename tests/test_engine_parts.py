@@ -29,6 +29,7 @@ from plas.engine.superpixels import (
     loss_and_gradient,
     optimise_centres,
 )
+from plas.engine.survey import SurveyClassifier, fit_survey_classifier
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -278,8 +279,61 @@ def test_unlabelled_segment_takes_the_most_similar_by_the_membership_kernel(sigm
     t = torch.tensor([0.0, 0.6, 1.0])[torch.from_numpy(segments.ravel()).long()][:, None]
     source = FullResolutionFeatures(t, grid_for(height, width, 100), height, width)
     points = np.array([1 * width + 2, 2 * width + 25])
-    classes = segment_classes(segments, points, np.array([0, 1]), source, None, sigma_xy, 0.5534)
+    member = MemberConfig(sigma_xy=sigma_xy, sigma_feature=0.5534)
+    classes = segment_classes(segments, points, np.array([0, 1]), source, member, EngineConfig())
     assert classes.tolist() == [0, expected, 1]
+
+
+def _three_segment_scene():
+    """Left (class 0, T = 0), an unlabelled middle (T = 0.6), right (class 1, T = 1)."""
+    height, width = 4, 30
+    segments = np.zeros((height, width), dtype=np.int32)
+    segments[:, 10:13] = 1
+    segments[:, 13:] = 2
+    t = torch.tensor([0.0, 0.6, 1.0])[torch.from_numpy(segments.ravel()).long()][:, None]
+    source = FullResolutionFeatures(t, grid_for(height, width, 100), height, width)
+    return segments, source, np.array([1 * width + 2, 2 * width + 25]), np.array([0, 1])
+
+
+def test_features_rule_is_the_nearest_labelled_segment_in_t_alone():
+    segments, source, points, classes = _three_segment_scene()
+    engine = EngineConfig(unlabelled_rule="features")
+    member = MemberConfig(sigma_xy=0.631, sigma_feature=0.5534)
+    assert segment_classes(segments, points, classes, source, member, engine).tolist() == [0, 1, 1]
+
+
+def test_survey_rule_names_a_class_no_point_of_the_image_hit():
+    """Other images of the survey labelled T = 0.6 as class 2: the middle becomes class 2, which
+    no point of this image has; a weightless classifier leaves the kernel's choice (class 0)."""
+    segments, source, points, classes = _three_segment_scene()
+    rng = np.random.default_rng(0)
+    survey_t = np.concatenate([rng.normal(v, 0.05, 30) for v in (0.0, 1.0, 0.6)])[:, None]
+    survey_classes = np.repeat([0, 1, 2], 30)
+    classifier = fit_survey_classifier(survey_t.astype(np.float32), survey_classes, 3)
+    member = MemberConfig(sigma_xy=0.631, sigma_feature=0.5534)
+    engine = EngineConfig(unlabelled_rule="survey", survey_weight=2.0, survey_floor=0.05)
+    named = segment_classes(segments, points, classes, source, member, engine, classifier)
+    assert named.tolist() == [0, 2, 1]
+    silent = engine.model_copy(update={"survey_weight": 0.0})
+    assert segment_classes(segments, points, classes, source, member, silent, classifier).tolist() == [0, 0, 1]
+
+
+def test_survey_classifier_round_trips_through_plain_arrays():
+    rng = np.random.default_rng(1)
+    features = rng.normal(size=(40, 3)).astype(np.float32)
+    labels = (features[:, 0] > 0).astype(np.int64) * 3  # classes 0 and 3 of 5
+    classifier = fit_survey_classifier(features, labels, 5)
+    again = SurveyClassifier.from_arrays(classifier.to_arrays())
+    probabilities = again.probabilities(torch.from_numpy(features))
+    assert probabilities.shape == (40, 5)
+    assert torch.allclose(probabilities, classifier.probabilities(torch.from_numpy(features)))
+    assert probabilities[:, [1, 2, 4]].abs().max() == 0
+    assert (probabilities.argmax(1).numpy() == labels).mean() > 0.9
+
+
+def test_survey_classifier_refuses_a_single_class():
+    with pytest.raises(ValueError, match="two classes"):
+        fit_survey_classifier(np.zeros((5, 2), np.float32), np.zeros(5, np.int64), 3)
 
 # --- connectivity -------------------------------------------------------------------------
 
@@ -316,3 +370,18 @@ def test_vote_majority_unlabelled_and_documented_tie_rules():
     winner, agreement = vote(members, "lowest_class")
     assert winner.tolist() == [0, 1, 3, 255, 1, 4]
     assert agreement.tolist() == [1, 2, 1, 0, 1, 3]
+
+
+# --- density schedule ---------------------------------------------------------------------
+
+
+def test_density_schedule_is_monotone_documented_and_fixed_means_one():
+    from plas.engine import density
+
+    counts = [1, 5, 10, 17, 25, 40, 50, 75, 100, 200, 300, 1000]
+    factors = [density.conflict_scale(n) for n in counts]
+    assert all(a <= b + 1e-12 for a, b in zip(factors, factors[1:]))
+    for points, factor in density.CONFLICT_SCHEDULE:
+        assert density.conflict_scale(points) == pytest.approx(factor)
+        assert f"{factor:g}" in density.__doc__
+    assert {density.conflict_scale(n, "fixed") for n in counts} == {1.0}

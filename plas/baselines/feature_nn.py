@@ -63,33 +63,59 @@ def feature_nearest_neighbour(
     """Dense mask by nearest point in feature space (plus position when ``position_weight`` >
     0, scaled by ``bandwidths``); ``segments[0]`` = the index of that point."""
     check_inputs(image, points)
-    full_shape = image.shape[:2]
     start = time.perf_counter()
+    space = feature_space(
+        image, encoder=encoder, config=config, device=device,
+        position_weight=position_weight, bandwidths=bandwidths,
+    )  # fmt: skip
+    featured = time.perf_counter()
+    result = nearest_in_space(space, points, image.shape[:2])
+    result.timings = {"features": featured - start, "nearest": time.perf_counter() - featured}
+    return result
+
+
+def feature_space(
+    image: np.ndarray,
+    *,
+    encoder: torch.nn.Module,
+    config: EngineConfig = EngineConfig(),
+    device: str | torch.device = "cpu",
+    position_weight: float = 0.0,
+    bandwidths: MemberConfig = MemberConfig(),
+) -> torch.Tensor:
+    """The space the nearest point is looked up in, float32 [D, h, w] at the working size: the
+    encoder features / sigma_feature and, when ``position_weight`` > 0, x, y / sigma_xy (weighted).
+    It depends on the image only, so one image's space serves any number of point sets."""
+    shape = working_shape(*image.shape[:2], config.max_side)
+    with torch.no_grad():
+        features = pixel_features(resize_image(image, shape), encoder, config, device).float()
+        if position_weight > 0:
+            position = _grid_xy(shape, config, features.device) / bandwidths.sigma_xy  # [2, h, w]
+            features = torch.cat([features / bandwidths.sigma_feature, position_weight * position])
+    return features
+
+
+def nearest_in_space(
+    space: torch.Tensor, points: Points, full_shape: tuple[int, int]
+) -> PropagationResult:
+    """Every pixel of a ``full_shape`` image takes the class of the point nearest to it in
+    ``space`` ([D, h, w] from :func:`feature_space`)."""
     if len(points) == 0:
         mask = np.full(full_shape, IGNORE, np.uint8)
         return baseline_result(
             mask, np.zeros_like(mask), np.full((1, *full_shape), -1, np.int32), {"nearest": 0.0}
         )
-    shape = working_shape(*full_shape, config.max_side)
-    working = resize_image(image, shape)
+    shape = tuple(space.shape[1:])
     with torch.no_grad():
-        features = pixel_features(working, encoder, config, device).float()  # [C, h, w]
-        if position_weight > 0:
-            position = _grid_xy(shape, config, features.device) / bandwidths.sigma_xy  # [2, h, w]
-            features = torch.cat([features / bandwidths.sigma_feature, position_weight * position])
-        featured = time.perf_counter()
         rows, cols = points_to_working(points, full_shape, shape)
-        at = {"device": features.device}
-        anchors = features[:, torch.as_tensor(rows, **at), torch.as_tensor(cols, **at)].T  # [P, D]
-        pixels = features.flatten(1).T  # [h*w, D]
+        at = {"device": space.device}
+        anchors = space[:, torch.as_tensor(rows, **at), torch.as_tensor(cols, **at)].T  # [P, D]
+        pixels = space.flatten(1).T  # [h*w, D]
         nearest = nearest_feature_index(pixels, anchors).reshape(shape).cpu().numpy()  # [h, w]
     nearest = resample_nearest(nearest, full_shape).astype(np.int32)
     mask = points.classes.astype(np.uint8)[nearest]
     return baseline_result(
-        mask=mask,
-        agreement=np.ones(full_shape, np.uint8),
-        segments=nearest[None],
-        timings={"features": featured - start, "nearest": time.perf_counter() - featured},
+        mask=mask, agreement=np.ones(full_shape, np.uint8), segments=nearest[None], timings={}
     )
 
 

@@ -18,6 +18,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from plas.config import EngineConfig
 from plas.engine.grid import Grid, grid_for
+from plas.labels.points import Points
 
 XYLAB_CHANNELS = 5
 HIDDEN_CHANNELS = 64
@@ -208,6 +209,34 @@ def encode(
     features = features.reshape(batch, grid.height * grid.width, -1)
     norm = torch.linalg.vector_norm(features, dim=-1).mean(dim=1)  # [B]
     return features / torch.where(norm > 0, norm, torch.ones_like(norm))[:, None, None]
+
+
+def processing_size(height: int, width: int, max_side: int | None) -> tuple[int, int]:
+    """The size the engine optimises at: the image's own, or downscaled to ``max_side``."""
+    if max_side is None or max(height, width) <= max_side:
+        return height, width
+    scale = max_side / max(height, width)
+    return max(1, round(height * scale)), max(1, round(width * scale))
+
+
+def resize_to_processing(pixels: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """uint8 [B, H, W, 3] images at the processing ``size``: unchanged when it is theirs, else
+    antialiased bilinear (float 0..255, which the features take like uint8)."""
+    if tuple(pixels.shape[1:3]) == tuple(size):
+        return pixels
+    return F.interpolate(
+        pixels.permute(0, 3, 1, 2).float(), size=size, mode="bilinear", antialias=True
+    ).permute(0, 2, 3, 1)
+
+
+def scaled_point_index(
+    points: Points, size: tuple[int, int], processing: tuple[int, int]
+) -> np.ndarray:
+    """Flat pixel index of every point at the processing size, int64 [P]."""
+    (height, width), (proc_height, proc_width) = size, processing
+    rows = np.minimum((points.rows + 0.5) * proc_height / height, proc_height - 1)
+    cols = np.minimum((points.cols + 0.5) * proc_width / width, proc_width - 1)
+    return rows.astype(np.int64) * proc_width + cols.astype(np.int64)
 
 
 def pixel_features(

@@ -14,7 +14,6 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from plas.config import PropagationConfig
@@ -27,11 +26,16 @@ from plas.engine.features import (
     encode,
     inference_encoder,
     pixel_xy,
+    processing_size,
+    resize_to_processing,
+    scaled_point_index,
 )
+from plas.engine.density import conflict_scale
 from plas.engine.grid import grid_for
 from plas.engine.propagate import segment_classes
 from plas.engine.result import UNLABELLED, PropagationResult
 from plas.engine.superpixels import PointFeatures, optimise_centres
+from plas.engine.survey import SurveyClassifier
 from plas.labels.points import Points
 
 MAX_CLASS = UNLABELLED - 1
@@ -45,11 +49,14 @@ def propagate(
     device: str | torch.device = "cpu",
     encoder: nn.Module | None = None,
     batch_size: int = 4,
+    survey_classifier: SurveyClassifier | None = None,
 ) -> PropagationResult | list[PropagationResult]:
     """Dense masks from point labels: one uint8 [H, W, 3] image and its ``Points`` give one
     result; sequences (sizes may differ) give a list in the same order.
 
     ``encoder`` lets a worker build the encoder once (:func:`build_encoder`) for many calls.
+    ``survey_classifier`` is required by ``engine.unlabelled_rule: survey``
+    (:func:`plas.engine.survey.fit_survey_classifier`, fitted once per survey).
     Raises ValueError naming the image and point for malformed input.
     """
     single = isinstance(images, np.ndarray)
@@ -63,6 +70,11 @@ def propagate(
         _validate(index, image, image_points)
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if config.engine.unlabelled_rule == "survey" and survey_classifier is None:
+        raise ValueError(
+            "unlabelled_rule 'survey' needs a survey_classifier: fit one on the survey's points "
+            "with plas.engine.survey.fit_survey_classifier"
+        )
     device = torch.device(device)
     if encoder is None:
         encoder = build_encoder(config.engine, device)
@@ -82,6 +94,7 @@ def propagate(
                     config,
                     fast,
                     device,
+                    survey_classifier,
                 )
                 for i, output in zip(batch, outputs, strict=True):
                     results[i] = output
@@ -134,19 +147,13 @@ def _fast_math(device: torch.device):
         torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = previous
 
 
-def _processing_size(height: int, width: int, max_side: int | None) -> tuple[int, int]:
-    if max_side is None or max(height, width) <= max_side:
-        return height, width
-    scale = max_side / max(height, width)
-    return max(1, round(height * scale)), max(1, round(width * scale))
-
-
 def _propagate_batch(
     images: list[np.ndarray],
     points: list[Points],
     config: PropagationConfig,
     encoder: InferenceEncoder,
     device: torch.device,
+    survey_classifier: SurveyClassifier | None,
 ) -> list[PropagationResult]:
     engine = config.engine
     members = config.active_members
@@ -161,14 +168,8 @@ def _propagate_batch(
         clock = now
 
     pixels = torch.from_numpy(np.stack(images)).to(device)  # [B, H, W, 3] uint8
-    proc_height, proc_width = _processing_size(height, width, engine.max_side)
-    if (proc_height, proc_width) != (height, width):
-        pixels = F.interpolate(
-            pixels.permute(0, 3, 1, 2).float(),
-            size=(proc_height, proc_width),
-            mode="bilinear",
-            antialias=True,
-        ).permute(0, 2, 3, 1)  # float 0..255; the features take it like uint8
+    proc_height, proc_width = processing_size(height, width, engine.max_side)
+    pixels = resize_to_processing(pixels, (proc_height, proc_width))
     grid = grid_for(proc_height, proc_width, engine.num_superpixels)
     features = encode(pixels, grid, encoder, engine)  # [B, n, C_T]
     xy = pixel_xy(grid, device)  # [n, 2]
@@ -176,14 +177,15 @@ def _propagate_batch(
 
     point_index, point_classes = [], []
     for image_points in points:
-        rows = np.minimum((image_points.rows + 0.5) * proc_height / height, proc_height - 1)
-        cols = np.minimum((image_points.cols + 0.5) * proc_width / width, proc_width - 1)
-        flat = rows.astype(np.int64) * proc_width + cols.astype(np.int64)
+        flat = scaled_point_index(image_points, (height, width), (proc_height, proc_width))
         point_index.append(torch.from_numpy(flat).to(device))
         point_classes.append(torch.from_numpy(image_points.classes.astype(np.int64)).to(device))
     point_features = PointFeatures.gather(xy, features, point_index, point_classes)
     seeds = [engine.seed] * len(images)
-    centres = optimise_centres(xy, features, point_features, grid, members, engine, seeds)
+    scales = [conflict_scale(len(image_points), engine.density) for image_points in points]
+    centres = optimise_centres(
+        xy, features, point_features, grid, members, engine, seeds, conflict_scales=scales
+    )
     lap("superpixels")
 
     sigma_xy = torch.tensor([m.sigma_xy for m in members], device=device)
@@ -198,17 +200,10 @@ def _propagate_batch(
             [connected_segments(m.reshape(height, width), flat_points, min_size) for m in labels]
         )  # [M, H, W]
         lap("assign")
-        fallback = engine.fallback_class
         masks = np.stack(
             [
                 segment_classes(
-                    m,
-                    flat_points,
-                    image_points.classes,
-                    source,
-                    fallback,
-                    member.sigma_xy,
-                    member.sigma_feature,
+                    m, flat_points, image_points.classes, source, member, engine, survey_classifier
                 )[m]
                 for m, member in zip(segments, members, strict=True)
             ]

@@ -1,12 +1,15 @@
 """Point labels into segments: a segment with points takes their majority class; one without
-takes the class of the labelled segment whose mean feature is most similar, or the configured
-fallback class.
+takes a class by ``EngineConfig.unlabelled_rule``, or the configured fallback class.
 
-Similarity is the method's own membership kernel on the mean of F = [X, T] per segment:
--|X_a - X_b|^2 / (2 sx^2) - |T_a - T_b|^2 / (2 st^2) with the member's bandwidths. The authors'
-code compares T alone (Euclidean); on EilatMixx (690x460, 300 points) the kernel scores the
-ensemble ~2 mIoU higher, because a segment then takes its class from a similar segment nearby
-rather than from a similar one across the image.
+- ``similarity`` (default): the class of the most similar labelled segment by the method's own
+  membership kernel on the mean of F = [X, T] per segment, -|X_a - X_b|^2 / (2 sx^2) -
+  |T_a - T_b|^2 / (2 st^2) with the member's bandwidths. On EilatMixx (690x460, 300 points) it
+  scores the ensemble ~2 mIoU above ``features``: a segment takes its class from a similar
+  segment nearby rather than from a similar one across the image.
+- ``features``: the nearest labelled segment by T alone (Euclidean), as the authors' code does.
+- ``survey``: the same kernel's weights over the labelled segments, summed per class, combined
+  with a classifier fitted on every labelled point of the survey (:mod:`plas.engine.survey`), so
+  a segment of a class that no point of its image hit can still be named.
 """
 
 from __future__ import annotations
@@ -14,8 +17,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from plas.config import EngineConfig, MemberConfig
 from plas.engine.features import FullResolutionFeatures
 from plas.engine.result import UNLABELLED
+from plas.engine.survey import SurveyClassifier
 
 
 def segment_means(
@@ -63,17 +68,19 @@ def segment_classes(
     point_pixels: np.ndarray,
     point_classes: np.ndarray,
     source: FullResolutionFeatures,
-    fallback_class: int | None,
-    sigma_xy: float,
-    sigma_t: float,
+    member: MemberConfig,
+    engine: EngineConfig,
+    survey_classifier: SurveyClassifier | None = None,
 ) -> np.ndarray:
     """Class of every segment, uint8 [S] (255 where no point exists in the image at all).
 
-    Majority ties inside a segment go to the lowest class index. ``sigma_xy``, ``sigma_t``: the
-    member's bandwidths, which weigh position against feature in the similarity.
+    Majority ties inside a segment go to the lowest class index. Segments without points follow
+    ``engine.fallback_class`` when set, else ``engine.unlabelled_rule`` with the member's
+    bandwidths (see the module docstring).
     """
     flat = segments.ravel()
     count = int(flat.max()) + 1
+    fallback_class = engine.fallback_class
     if point_pixels.size == 0:
         fill = UNLABELLED if fallback_class is None else fallback_class
         return np.full(count, fill, dtype=np.uint8)
@@ -91,15 +98,51 @@ def segment_classes(
         return classes
     device = source.features.device
     flat_segments = torch.from_numpy(flat.astype(np.int64)).to(device)
-    mean_f = torch.cat(
-        (
-            segment_centroids(flat_segments, count, source) / sigma_xy,
-            segment_means(flat_segments, count, source) / sigma_t,
-        ),
-        dim=1,
-    )  # [S, 2 + C_T]: nearest in this space = highest membership kernel
+    means = segment_means(flat_segments, count, source)  # [S, C_T]
     labelled_ids = torch.from_numpy(np.flatnonzero(labelled)).to(device)
     unlabelled_ids = torch.from_numpy(np.flatnonzero(~labelled)).to(device)
-    nearest = torch.cdist(mean_f[unlabelled_ids], mean_f[labelled_ids]).argmin(dim=1)
-    classes[~labelled] = classes[labelled_ids[nearest].cpu().numpy()]
+    if engine.unlabelled_rule == "features":
+        nearest = torch.cdist(means[unlabelled_ids], means[labelled_ids]).argmin(dim=1)
+        classes[~labelled] = classes[labelled_ids[nearest].cpu().numpy()]
+        return classes
+    scaled = torch.cat(
+        (segment_centroids(flat_segments, count, source) / member.sigma_xy, means / member.sigma_feature),
+        dim=1,
+    )  # [S, 2 + C_T]: -|a - b|^2 / 2 here is the membership kernel's exponent
+    distance = torch.cdist(scaled[unlabelled_ids], scaled[labelled_ids])  # [U, L]
+    if engine.unlabelled_rule == "similarity":
+        classes[~labelled] = classes[labelled_ids[distance.argmin(dim=1)].cpu().numpy()]
+        return classes
+    assert survey_classifier is not None, "checked by plas.propagate"
+    evidence = _survey_evidence(
+        distance, classes[labelled_ids.cpu().numpy()], means[unlabelled_ids], engine, survey_classifier
+    )
+    classes[~labelled] = evidence.argmax(dim=1).cpu().numpy().astype(np.uint8)
     return classes
+
+
+def _survey_evidence(
+    distance: torch.Tensor,
+    labelled_classes: np.ndarray,
+    unlabelled_means: torch.Tensor,
+    engine: EngineConfig,
+    classifier: SurveyClassifier,
+) -> torch.Tensor:
+    """log p_image(c) + w log p_survey(c) per unlabelled segment, [U, num_classes].
+
+    p_image: the labelled segments' kernel weights exp(-d^2 / 2), summed per class and
+    normalised, raised to ``survey_floor`` for classes the image's points never hit.
+    p_survey: the survey classifier on the segment's mean feature.
+    """
+    num_classes = max(classifier.num_classes, int(labelled_classes.max()) + 1)
+    exponent = -0.5 * distance.square()
+    kernel = torch.exp(exponent - exponent.amax(dim=1, keepdim=True))  # [U, L]
+    owner = torch.as_tensor(labelled_classes.astype(np.int64), device=distance.device)
+    in_image = torch.zeros(distance.shape[0], num_classes, device=distance.device)
+    in_image.index_add_(1, owner, kernel)
+    in_image = in_image / in_image.sum(dim=1, keepdim=True)
+    survey = torch.zeros_like(in_image)
+    survey[:, : classifier.num_classes] = classifier.probabilities(unlabelled_means)
+    return torch.log(in_image.clamp_min(engine.survey_floor)) + engine.survey_weight * torch.log(
+        survey.clamp_min(1e-9)
+    )

@@ -8,6 +8,7 @@ and stops on its own; a stopped problem drops out of the computation.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -170,8 +171,12 @@ def optimise_centres(
     members: tuple[MemberConfig, ...],
     config: EngineConfig,
     seeds: list[int],
+    conflict_scales: Sequence[float] | None = None,
 ) -> torch.Tensor:
     """Lowest-loss centres of every member of every image: float [B, M, K, 2 + C_T].
+
+    ``conflict_scales`` (one per image, default 1) multiply every member's conflict weight: the
+    density schedule (:mod:`plas.engine.density`) sets it from the image's number of points.
 
     Each member starts from its own copy of the grid initialisation and draws its own pixels
     each step from a generator seeded by the image's seed, so a result depends on neither the
@@ -187,6 +192,9 @@ def optimise_centres(
     sigma_xy = torch.tensor([m.sigma_xy for m in members], device=device).repeat(batch)
     sigma_t = torch.tensor([m.sigma_feature for m in members], device=device).repeat(batch)
     weight = torch.tensor([m.conflict_weight for m in members], device=device).repeat(batch)
+    if conflict_scales is not None:
+        per_image = torch.tensor(list(conflict_scales), device=device, dtype=weight.dtype)
+        weight = weight * per_image.repeat_interleave(num_members)
 
     centres = initial_centres(xy, features, grid).repeat_interleave(num_members, dim=0)
     draws = _pixel_draws(seeds, num_members, config, num_pixels).to(device)  # [BM, S, P]

@@ -1,0 +1,467 @@
+"""Stage One under photo-level cross-validation: baselines and PLAS variants at 10-300 points.
+
+EilatMixx tiles at half resolution (690x460); the 12 source photos are split into ``--folds``
+folds (tiles of one photo never on both sides). Points are drawn from each tile's mask, ``--draws``
+times per count, and every method gets the same points. A PLAS setting that is tuned (the conflict
+factor of the density schedule, the unlabelled rule) is chosen, for each held-out fold, by the
+mean mIoU over draws on the other folds at that count, and scored on the held-out fold; the
+table pools every tile's confusion matrix (each from its own fold's choice) per draw and prints
+mean +- std of mIoU over draws. Rows:
+
+- baselines (``nearest``, ``feature-xy-nn``, ``coralseg``, ``fast-multilevel``);
+- ``plas fixed``: today's ensemble (conflict factor 1, similarity rule);
+- ``plas density (cv)``: the conflict factor chosen per fold from ``--factors``;
+- ``plas density+rule (cv)``: factor and unlabelled rule chosen per fold;
+- ``plas shipped``: the schedule in plas/engine/density.py with the default rule (fitted on all
+  folds, so it is not an honest estimate; the cv rows are).
+
+Confusion matrices are cached per (method, count) under ``--cache``, so a rerun (or a run with
+more methods) computes only what is missing. ``--moorea`` adds the held-out point table on the
+Moorea CoralNet export (half of each image's points in, the other half scored, two splits).
+
+    python bench/stage_one_cv.py                         # the full table (long: about an hour)
+    python bench/stage_one_cv.py --points 10 --draws 2 --limit 8   # smoke test
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import itertools
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from plas.baselines.multilevel import (
+    MultilevelConfig,
+    join_from_finest,
+    level_counts,
+    level_labels,
+    mode_over_levels,
+    superpixel_levels,
+)
+from plas.baselines.common import points_to_working, resample_nearest
+from plas.baselines.feature_nn import feature_space, nearest_in_space
+from plas.baselines.registry import MethodRegistry
+from plas.config import PropagationConfig
+from plas.engine.ensemble import vote
+from plas.engine.features import FullResolutionFeatures, build_encoder, pixel_features
+from plas.engine.grid import grid_for
+from plas.engine.density import conflict_scale
+from plas.engine.pipeline import propagate
+from plas.engine.propagate import segment_classes
+from plas.engine.survey import fit_survey_classifier
+from plas.images import read_image
+from plas.labels.labelset import read_labelset
+from plas.labels.masks import read_index_mask, sample_points
+from plas.labels.points import Points
+from plas.metrics import confusion_matrix, scores
+from plas.report.benchmark import downscale_pair
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+PHOTO_PREFIX = 10  # tiles of one EilatMixx photo share their first 10 characters
+UNTUNED_FROM = 300  # the members' conflict weights were calibrated at 300 points
+BASELINES = ("nearest", "feature-xy-nn", "coralseg", "fast-multilevel")
+RULES = {
+    "similarity": {"unlabelled_rule": "similarity"},
+    "features": {"unlabelled_rule": "features"},
+    "survey": {"unlabelled_rule": "survey"},
+}
+
+
+@dataclass(frozen=True)
+class Tile:
+    name: str
+    image: np.ndarray
+    mask: np.ndarray
+
+    @property
+    def photo(self) -> str:
+        return self.name[:PHOTO_PREFIX]
+
+
+def load_tiles(folder: Path, max_side: int, limit: int | None) -> list[Tile]:
+    names = sorted(p.name for p in (folder / "images").iterdir() if p.suffix.lower() == ".png")
+    tiles = []
+    for name in names[:limit]:
+        image, mask = downscale_pair(
+            read_image(folder / "images" / name), read_index_mask(folder / "labels" / name), max_side
+        )
+        tiles.append(Tile(name, image, mask))
+    return tiles
+
+
+def photo_folds(tiles: Sequence[Tile], folds: int) -> dict[str, int]:
+    """Fold of every source photo: photos in name order, dealt round-robin after a seeded
+    shuffle, so each fold holds whole photos."""
+    photos = sorted({tile.photo for tile in tiles})
+    order = np.random.default_rng(0).permutation(len(photos))
+    return {photos[p]: i % folds for i, p in enumerate(order)}
+
+
+def draw_points(tile: Tile, count: int, draw: int) -> Points:
+    digest = hashlib.sha256(f"stage-one-cv:{draw}:{tile.name}:{count}".encode()).digest()
+    return sample_points(tile.mask, count, seed=int.from_bytes(digest[:4], "little"))
+
+
+class Cache:
+    """Confusion matrices per (method, count), one .npz each, keyed ``tile|draw``."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        folder.mkdir(parents=True, exist_ok=True)
+        self.loaded: dict[tuple[str, int], dict[str, np.ndarray]] = {}
+
+    def table(self, method: str, count: int) -> dict[str, np.ndarray]:
+        key = (method, count)
+        if key not in self.loaded:
+            path = self._path(method, count)
+            self.loaded[key] = dict(np.load(path)) if path.exists() else {}
+        return self.loaded[key]
+
+    def has(self, method: str, count: int, tile: str, draw: int) -> bool:
+        return f"{tile}|{draw}" in self.table(method, count)
+
+    def put(self, method: str, count: int, tile: str, draw: int, matrix: np.ndarray) -> None:
+        self.table(method, count)[f"{tile}|{draw}"] = matrix
+
+    def save(self) -> None:
+        for (method, count), table in self.loaded.items():
+            if table:
+                np.savez(self._path(method, count), **table)
+
+    def _path(self, method: str, count: int) -> Path:
+        return self.folder / f"{method.replace(' ', '_')}@{count}.npz"
+
+
+def plas_method(factor: float, rule: str) -> str:
+    return f"plas f={factor:g} {rule}"
+
+
+def run_plas(
+    tiles: Sequence[Tile],
+    counts: Sequence[int],
+    draws: int,
+    factors: Sequence[float],
+    cache: Cache,
+    num_classes: int,
+    log: Callable[[str], None],
+) -> None:
+    """Every (factor, rule) PLAS variant; one propagation per factor, rules re-scored on its
+    segments (the rule does not change the superpixels)."""
+    base = PropagationConfig()
+    engine = base.engine.model_copy(update={"density": "fixed"})
+    encoder = build_encoder(engine)
+    for count in counts:
+        classifiers = _survey_classifiers(tiles, count, draws, engine, encoder, num_classes)
+        for factor in factors if count < UNTUNED_FROM else [1.0]:
+            members = tuple(
+                m.model_copy(update={"conflict_weight": m.conflict_weight * factor}) for m in base.members
+            )
+            config = base.model_copy(update={"engine": engine, "members": members})
+            started = time.perf_counter()
+            for tile in tiles:
+                todo = [
+                    d for d in range(draws)
+                    if not all(cache.has(plas_method(factor, r), count, tile.name, d) for r in RULES)
+                ]  # fmt: skip
+                if not todo:
+                    continue
+                features = pixel_features(tile.image, encoder, engine, "cpu")  # [C_T, H, W]
+                height, width = tile.mask.shape
+                source = FullResolutionFeatures(
+                    features.reshape(features.shape[0], -1).T.contiguous(),
+                    grid_for(height, width, engine.num_superpixels), height, width,
+                )  # fmt: skip
+                for draw in todo:
+                    points = draw_points(tile, count, draw)
+                    result = propagate(tile.image, points, config, encoder=encoder)
+                    flat = points.rows.astype(np.int64) * width + points.cols
+                    for rule, update in RULES.items():
+                        rule_engine = engine.model_copy(update=update)
+                        masks = np.stack([
+                            segment_classes(
+                                segments, flat, points.classes, source, member, rule_engine,
+                                classifiers[draw],
+                            )[segments]
+                            for segments, member in zip(result.segments, members, strict=True)
+                        ])  # fmt: skip
+                        mask, _ = vote(masks, base.tie_break)
+                        matrix = confusion_matrix(mask, tile.mask, num_classes)
+                        cache.put(plas_method(factor, rule), count, tile.name, draw, matrix)
+            cache.save()
+            log(f"plas factor {factor:g} @ {count}: {time.perf_counter() - started:.0f} s")
+
+
+def _survey_classifiers(tiles, count, draws, engine, encoder, num_classes):
+    """Per draw, the survey classifier fitted on every tile's drawn points (the survey's input)."""
+    rows: dict[int, list[np.ndarray]] = defaultdict(list)
+    labels: dict[int, list[np.ndarray]] = defaultdict(list)
+    for tile in tiles:
+        features = pixel_features(tile.image, encoder, engine, "cpu")  # [C_T, H, W]
+        for draw in range(draws):
+            points = draw_points(tile, count, draw)
+            rows[draw].append(features[:, points.rows, points.cols].T.numpy())
+            labels[draw].append(points.classes.astype(np.int64))
+    return {
+        draw: fit_survey_classifier(np.concatenate(rows[draw]), np.concatenate(labels[draw]), num_classes)
+        for draw in range(draws)
+    }
+
+
+def run_baselines(
+    tiles: Sequence[Tile],
+    counts: Sequence[int],
+    draws: int,
+    methods: Sequence[str],
+    cache: Cache,
+    num_classes: int,
+    log: Callable[[str], None],
+) -> None:
+    """Each baseline through its library parts, with the work that depends on the image alone
+    (the feature space, the SLIC levels of a count) done once per tile for all draws."""
+    engine = PropagationConfig().engine
+    encoder = build_encoder(engine)
+    registry = MethodRegistry(encoder=encoder)
+    multilevel = MultilevelConfig()
+    for count in counts:
+        started = time.perf_counter()
+        for tile in tiles:
+            todo = {
+                m: [d for d in range(draws) if not cache.has(m, count, tile.name, d)] for m in methods
+            }
+            if not any(todo.values()):
+                continue
+            if todo.get("feature-xy-nn"):
+                space = feature_space(
+                    tile.image, encoder=encoder, config=engine,
+                    position_weight=registry.position_weight, bandwidths=registry.propagation.single,
+                )  # fmt: skip
+            if todo.get("coralseg") or todo.get("fast-multilevel"):
+                levels = superpixel_levels(tile.image, level_counts(count, multilevel), multilevel)
+            for method, pending in todo.items():
+                for draw in pending:
+                    points = draw_points(tile, count, draw)
+                    if method in ("coralseg", "fast-multilevel"):
+                        mask = _multilevel_mask(levels, points, tile.mask.shape, method)
+                    elif method == "feature-xy-nn":
+                        mask = nearest_in_space(space, points, tile.mask.shape).mask
+                    else:
+                        mask = registry.method(method)([tile.image], [points])[0].mask
+                    cache.put(method, count, tile.name, draw, confusion_matrix(mask, tile.mask, num_classes))
+        cache.save()
+        log(f"baselines @ {count}: {time.perf_counter() - started:.0f} s")
+
+
+def _multilevel_mask(levels: np.ndarray, points: Points, shape, method: str) -> np.ndarray:
+    """CoralSeg / Fast Multilevel on SLIC levels computed once per (tile, count) for all draws
+    (the levels depend on the count, not on where the points fall)."""
+    rows, cols = points_to_working(points, shape, levels.shape[1:])
+    labels = level_labels(levels, rows, cols, points.classes.astype(np.int64))
+    mask = join_from_finest(labels) if method == "coralseg" else mode_over_levels(labels)
+    return resample_nearest(mask, shape)
+
+
+def pooled_miou(cache: Cache, method: str, count: int, tiles: Sequence[str], draw: int) -> float:
+    table = cache.table(method, count)
+    return 100 * scores(sum(table[f"{tile}|{draw}"] for tile in tiles)).miou
+
+
+def cross_validated(
+    cache: Cache,
+    candidates: Sequence[str],
+    count: int,
+    tiles: Sequence[Tile],
+    folds: dict[str, int],
+    draws: int,
+) -> tuple[list[float], list[str]]:
+    """mIoU per draw when each held-out fold uses the candidate best on the other folds."""
+    chosen = []
+    per_draw = [np.zeros(0)] * draws
+    matrices = [None] * draws
+    for fold in sorted(set(folds.values())):
+        train = [t.name for t in tiles if folds[t.photo] != fold]
+        test = [t.name for t in tiles if folds[t.photo] == fold]
+        if not train or not test:
+            continue
+        best = max(
+            candidates,
+            key=lambda m: np.mean([pooled_miou(cache, m, count, train, d) for d in range(draws)]),
+        )
+        chosen.append(best)
+        table = cache.table(best, count)
+        for d in range(draws):
+            fold_matrix = sum(table[f"{tile}|{d}"] for tile in test)
+            matrices[d] = fold_matrix if matrices[d] is None else matrices[d] + fold_matrix
+    per_draw = [100 * scores(m).miou for m in matrices]
+    return per_draw, chosen
+
+
+def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
+    names = [t.name for t in tiles]
+    rows: list[tuple[str, dict[int, str]]] = []
+
+    def row(label: str, values: dict[int, list[float]]) -> None:
+        rows.append((label, {c: f"{np.mean(v):5.1f} ±{np.std(v):4.1f}" for c, v in values.items()}))
+
+    for method in baselines:
+        row(method, {c: [pooled_miou(cache, method, c, names, d) for d in range(draws)] for c in counts})
+    row("plas fixed", {c: [pooled_miou(cache, plas_method(1.0, "similarity"), c, names, d) for d in range(draws)] for c in counts})
+    choices: dict[str, dict[int, list[str]]] = defaultdict(dict)
+    for label, rules in (("plas density (cv)", ["similarity"]), ("plas density+rule (cv)", list(RULES))):
+        values = {}
+        for count in counts:
+            present = [f for f in factors if cache.table(plas_method(f, "similarity"), count)]
+            candidates = [plas_method(f, r) for f, r in itertools.product(present, rules)]
+            values[count], choices[label][count] = cross_validated(cache, candidates, count, tiles, folds, draws)
+        row(label, values)
+    shipped = {}
+    for count in counts:
+        factor = conflict_scale(count)
+        if cache.table(plas_method(factor, "similarity"), count):
+            shipped[count] = [pooled_miou(cache, plas_method(factor, "similarity"), count, names, d) for d in range(draws)]
+    row("plas shipped (density auto)", shipped)
+    header = f"{'method':<28}" + "".join(f"{c:>13}" for c in counts)
+    print(f"EilatMixx {len(tiles)} tiles, {len(set(folds.values()))} photo folds, {draws} draws; mIoU mean ±std over draws")
+    print(header)
+    for label, values in rows:
+        print(f"{label:<28}" + "".join(f"{values.get(c, '-'):>13}" for c in counts))
+    for label, per_count in choices.items():
+        print(f"{label} chose, per fold: " + "; ".join(f"{c}: {', '.join(v)}" for c, v in per_count.items()))
+
+
+@dataclass(frozen=True)
+class PointImage:
+    """A Moorea photo at the working size, with its points (scaled) split into input and held out."""
+
+    name: str
+    image: np.ndarray
+    points: Points
+
+
+def load_moorea(folder: Path, max_side: int, limit: int | None = None) -> tuple[list[PointImage], int]:
+    """The Moorea CoralNet export at ``max_side``: images and their points (``Off`` dropped, as
+    the README's catalogue does), and the number of classes."""
+    from plas.baselines.common import resize_image, working_shape
+    from plas.labels.coralnet import points_by_image, read_coralnet_points
+
+    labelset = read_labelset(folder / "labelset.csv", "coralnet").without(["Off"])
+    table, _ = read_coralnet_points(folder / "all_annotations.csv", labelset, label_map={"Off": None})
+    result = []
+    for name, points in sorted(points_by_image(table).items())[:limit]:
+        image = read_image(folder / "images" / name)
+        shape = working_shape(*image.shape[:2], max_side)
+        rows, cols = points_to_working(points, image.shape[:2], shape)
+        result.append(PointImage(name, resize_image(image, shape), Points(rows, cols, points.classes)))
+    return result, len(labelset)
+
+
+def split_points(points: Points, split: int) -> tuple[Points, Points]:
+    """Half of the points in, the other half held out, by a seeded permutation per split."""
+    order = np.random.default_rng(split).permutation(len(points))
+    half = len(points) // 2
+
+    def subset(index: np.ndarray) -> Points:
+        index = np.sort(index)
+        return Points(points.rows[index], points.cols[index], points.classes[index])
+
+    return subset(order[:half]), subset(order[half:])
+
+
+def moorea_table(images: Sequence[PointImage], num_classes: int, splits: int, methods) -> None:
+    """Held-out point accuracy and mean class recall per method, averaged over splits."""
+    engine = PropagationConfig().engine
+    encoder = build_encoder(engine)
+    registry = MethodRegistry(encoder=encoder)
+    print(f"Moorea CoralNet export, {len(images)} images at 690 px, {splits} splits; "
+          "scored at the held-out half of each image's points")
+    print(f"{'method':<28}{'accuracy':>16}{'class recall':>16}")
+    for method in methods:
+        accuracy, recall = [], []
+        for split in range(splits):
+            halves = [split_points(item.points, split) for item in images]
+            classifier = None
+            if method == "plas survey":
+                features = [pixel_features(item.image, encoder, engine, "cpu") for item in images]
+                rows = np.concatenate([f[:, p.rows, p.cols].T.numpy() for f, (p, _) in zip(features, halves)])
+                labels = np.concatenate([p.classes for p, _ in halves]).astype(np.int64)
+                classifier = fit_survey_classifier(rows, labels, num_classes)
+            matrix = np.zeros((num_classes, num_classes + 1), np.int64)
+            for item, (given, held_out) in zip(images, halves, strict=True):
+                mask = _method_mask(method, registry, encoder, item.image, given, classifier)
+                truth = np.full(item.image.shape[:2], 255, np.uint8)
+                truth[held_out.rows, held_out.cols] = held_out.classes
+                matrix += confusion_matrix(mask, truth, num_classes)
+            score = scores(matrix)
+            accuracy.append(100 * score.pa)
+            recall.append(100 * score.mpa)
+        print(f"{method:<28}{np.mean(accuracy):>10.1f} ±{np.std(accuracy):3.1f}"
+              f"{np.mean(recall):>10.1f} ±{np.std(recall):3.1f}", flush=True)
+
+
+def _method_mask(method, registry, encoder, image, points, classifier) -> np.ndarray:
+    """The mask of a baseline or registry method, or of PLAS with an engine setting changed."""
+    engine_update = {"plas survey": {"unlabelled_rule": "survey"}, "plas fixed": {"density": "fixed"}}
+    if method not in engine_update:
+        return registry.method(method)([image], [points])[0].mask
+    config = PropagationConfig()
+    config = config.model_copy(
+        update={"engine": config.engine.model_copy(update=engine_update[method])}
+    )
+    return propagate(image, points, config, encoder=encoder, survey_classifier=classifier).mask
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", type=Path, default=REPO_ROOT.parent / "shared" / "data")
+    parser.add_argument("--max-side", type=int, default=690)
+    parser.add_argument("--points", default="10,25,50,100,300")
+    parser.add_argument("--draws", type=int, default=5)
+    parser.add_argument("--folds", type=int, default=3)
+    parser.add_argument("--factors", default="1,0.01", help="conflict factors the cv may pick")
+    parser.add_argument("--baselines", default=",".join(BASELINES))
+    parser.add_argument("--limit", type=int, help="first N tiles only (smoke test)")
+    parser.add_argument("--cache", type=Path, default=REPO_ROOT / "var" / "bench" / "stage_one_cv")
+    parser.add_argument("--table-only", action="store_true", help="print from the cache")
+    parser.add_argument("--moorea", action="store_true", help="the Moorea held-out point table only")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    eilat = args.data / "eilatmixx"
+    if not (eilat / "images").is_dir():
+        print(f"EilatMixx not found at {eilat} (--data)", file=sys.stderr)
+        return 2
+    baselines = [m for m in args.baselines.split(",") if m]
+    if args.moorea:
+        images, num_classes = load_moorea(args.data / "moorea-coralnet", args.max_side, args.limit)
+        methods = [*baselines, "plas fixed", "plas-ensemble", "plas survey"]
+        moorea_table(images, num_classes, splits=2, methods=methods)
+        return 0
+    counts = [int(c) for c in args.points.split(",")]
+    factors = [float(f) for f in args.factors.split(",")]
+    tiles = load_tiles(eilat, args.max_side, args.limit)
+    folds = photo_folds(tiles, args.folds)
+    num_classes = len(read_labelset(eilat / "legend.txt", "index_names"))
+    cache = Cache(args.cache / f"side{args.max_side}")
+
+    def log(message: str) -> None:
+        print(message, file=sys.stderr, flush=True)
+
+    if not args.table_only:
+        run_baselines(tiles, counts, args.draws, baselines, cache, num_classes, log)
+        run_plas(tiles, counts, args.draws, factors, cache, num_classes, log)
+    print_table(cache, tiles, folds, counts, args.draws, factors, baselines)
+    return 0
+
+
+if __name__ == "__main__":
+    torch.set_grad_enabled(False)
+    sys.exit(main())

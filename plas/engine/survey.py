@@ -1,0 +1,150 @@
+"""Survey-level evidence for the ``survey`` unlabelled rule: a light classifier over the engine's
+own pixel features, fitted once on every labelled point of a survey.
+
+At 10 points per image most images miss some of their classes, so a segment of a class that no
+point of its image hit can only be named from other images. CoralNet classifies points this way
+from a survey's labels; here the classifier's probabilities are combined, segment by segment,
+with the in-image evidence of the membership kernel (:mod:`plas.engine.propagate`). Fitting sees
+only the points given as input, never the pixels or points being scored.
+
+The classifier is multinomial logistic regression (scikit-learn) on standardised features; it is
+kept as plain arrays so a flow can cache it and ship it to workers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from plas.config import EngineConfig
+from plas.engine.features import (
+    encode,
+    inference_encoder,
+    processing_size,
+    resize_to_processing,
+    scaled_point_index,
+)
+from plas.engine.grid import grid_for
+from plas.labels.points import Points
+
+MIN_POINTS = 2  # a classifier needs at least two labelled points of two classes
+
+
+@dataclass(frozen=True)
+class SurveyClassifier:
+    """p(class | feature T) for ``num_classes`` classes: softmax(((T - mean) / scale) W + b).
+
+    ``classes`` lists the class indices that had points; the others get probability 0.
+    """
+
+    mean: np.ndarray  # [C_T]
+    scale: np.ndarray  # [C_T]
+    weights: np.ndarray  # [C_T, K]
+    bias: np.ndarray  # [K]
+    classes: np.ndarray  # [K] class indices
+    num_classes: int
+
+    def probabilities(self, features: torch.Tensor) -> torch.Tensor:
+        """Class probabilities of feature rows [S, C_T]: float32 [S, num_classes]."""
+        device = features.device
+        standard = (features.float() - _tensor(self.mean, device)) / _tensor(self.scale, device)
+        logits = standard @ _tensor(self.weights, device) + _tensor(self.bias, device)
+        known = torch.softmax(logits, dim=1)  # [S, K]
+        full = torch.zeros(features.shape[0], self.num_classes, device=device)
+        full[:, torch.as_tensor(self.classes, device=device)] = known
+        return full
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Plain arrays (``np.savez`` or a cache can hold them); :meth:`from_arrays` inverts."""
+        return {
+            "mean": self.mean,
+            "scale": self.scale,
+            "weights": self.weights,
+            "bias": self.bias,
+            "classes": self.classes,
+            "num_classes": np.array(self.num_classes),
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> SurveyClassifier:
+        return cls(
+            mean=np.asarray(arrays["mean"], np.float32),
+            scale=np.asarray(arrays["scale"], np.float32),
+            weights=np.asarray(arrays["weights"], np.float32),
+            bias=np.asarray(arrays["bias"], np.float32),
+            classes=np.asarray(arrays["classes"], np.int64),
+            num_classes=int(arrays["num_classes"]),
+        )
+
+
+def _tensor(array: np.ndarray, device: torch.device) -> torch.Tensor:
+    return torch.as_tensor(array, dtype=torch.float32, device=device)
+
+
+def point_features(
+    images: Sequence[np.ndarray],
+    points: Sequence[Points],
+    config: EngineConfig,
+    encoder: nn.Module,
+    device: str | torch.device = "cpu",
+) -> tuple[np.ndarray, np.ndarray]:
+    """The engine's feature T at every point of every image, and the points' classes:
+    float32 [P, C_T] and int64 [P] (images one at a time, at the engine's processing size)."""
+    device = torch.device(device)
+    fast = inference_encoder(encoder, config.precision, device)
+    rows, classes = [], []
+    for image, image_points in zip(images, points, strict=True):
+        if len(image_points) == 0:
+            continue
+        height, width = image.shape[:2]
+        proc_height, proc_width = processing_size(height, width, config.max_side)
+        pixels = torch.from_numpy(np.ascontiguousarray(image)).to(device)[None]
+        pixels = resize_to_processing(pixels, (proc_height, proc_width))
+        grid = grid_for(proc_height, proc_width, config.num_superpixels)
+        features = encode(pixels, grid, fast, config)[0]  # [n, C_T]
+        index = scaled_point_index(image_points, (height, width), (proc_height, proc_width))
+        rows.append(features[torch.from_numpy(index).to(device)].cpu().numpy())
+        classes.append(image_points.classes.astype(np.int64))
+    channels = config.feature_channels - 5 if config.feature_mode == "ssn" else 3
+    if not rows:
+        return np.zeros((0, channels), np.float32), np.zeros(0, np.int64)
+    return np.concatenate(rows).astype(np.float32), np.concatenate(classes)
+
+
+def fit_survey_classifier(
+    features: np.ndarray, classes: np.ndarray, num_classes: int, regularisation: float = 1.0
+) -> SurveyClassifier:
+    """Fit the classifier on the survey's labelled points (``features [P, C_T]``, ``classes
+    [P]``). ``regularisation`` is scikit-learn's inverse strength C. Raises ValueError when the
+    points do not hold two classes."""
+    from sklearn.linear_model import LogisticRegression
+
+    present = np.unique(classes)
+    if classes.size < MIN_POINTS or present.size < 2:
+        raise ValueError(
+            f"the survey classifier needs labelled points of at least two classes, got "
+            f"{classes.size} points of {present.size} classes"
+        )
+    if present.max() >= num_classes:
+        raise ValueError(f"class {int(present.max())} is outside the {num_classes} classes")
+    mean = features.mean(axis=0)
+    scale = features.std(axis=0)
+    scale = np.where(scale > 0, scale, 1.0)
+    model = LogisticRegression(C=regularisation, max_iter=1000)
+    model.fit((features - mean) / scale, classes)
+    weights, bias = model.coef_.T, model.intercept_
+    if present.size == 2:  # scikit-learn keeps one logit for two classes: expand to two
+        weights = np.concatenate([-weights / 2, weights / 2], axis=1)
+        bias = np.array([-bias[0] / 2, bias[0] / 2])
+    return SurveyClassifier(
+        mean=mean.astype(np.float32),
+        scale=scale.astype(np.float32),
+        weights=weights.astype(np.float32),
+        bias=bias.astype(np.float32),
+        classes=model.classes_.astype(np.int64),
+        num_classes=num_classes,
+    )
