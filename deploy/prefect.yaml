@@ -59,3 +59,17 @@ deployments:
         catalog: catalog.yaml
     work_pool: *process_pool
     tags: [plas, training]
+
+  - name: points
+    description: >-
+      Train Stage One's SSN encoder on the point labels alone of the catalog's training surveys
+      (points held out of the assignment are reconstructed from the others); set
+      config.labels to dense for surveys with dense masks. Cached by data, parameters and code
+      version; resumes from its checkpoint. Point propagation.engine.weights at the weights.
+    entrypoint: flows/encoder.py:train_encoder
+    parameters:
+      params:
+        catalog: catalog.yaml
+        config: {labels: points}
+    work_pool: *process_pool
+    tags: [plas, training, encoder]

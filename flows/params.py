@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from plas.config import EncoderTrainConfig
+
 
 class FlowParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -32,3 +34,13 @@ class ReprocessParams(FlowParams):
 
 class TrainParams(FlowParams):
     out: str | None = Field(None, description="model folder; None = <storage root>/models")
+
+
+class TrainEncoderParams(FlowParams):
+    surveys: list[str] | None = Field(None, description="survey ids; None = the training surveys")
+    out: str | None = Field(
+        None, description="weights file; None = <storage root>/models/encoder-<labels>-<key>.pt"
+    )
+    config: EncoderTrainConfig = Field(
+        EncoderTrainConfig(), description="labels (dense | points), iterations, crops, ..."
+    )

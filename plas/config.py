@@ -136,3 +136,38 @@ class TrainConfig(Strict):
                 f"({self.tile_size})"
             )
         return self
+
+
+class EncoderTrainConfig(Strict):
+    """Training the SSN encoder (issue 9) with the Superpixel Sampling Network objective
+    (Jampani et al., ECCV 2018): soft superpixel iterations, label reconstruction through the soft
+    assignment, and compactness. Defaults train in about five minutes on one CPU thread on the
+    EilatMixx tiles at half resolution; SSN itself trains 500k iterations on a GPU."""
+
+    labels: Literal["dense", "points"] = Field(
+        "dense", description="'dense': dense masks; 'points': only sparse points, scored at "
+        "points held out of the assignment"
+    )
+    scale: float = Field(0.5, gt=0, le=1, description="images are resized by this first")
+    crop_size: int = Field(128, ge=16, description="square random crop side (scaled pixels)")
+    batch_size: int = Field(4, ge=1, description="crops per iteration")
+    iterations: int = Field(200, ge=1, description="optimiser steps")
+    learning_rate: float = Field(1e-4, gt=0, description="Adam; SSN's own rate")
+    num_superpixels: int = Field(16, ge=1, description="superpixels per crop (grid_for)")
+    ssn_iterations: int = Field(5, ge=1, description="soft k-means iterations; SSN trains with 5")
+    compactness_weight: float = Field(
+        0.1, ge=0, description="weight of the compactness loss against label reconstruction"
+    )
+    held_out_fraction: float = Field(
+        0.5, gt=0, lt=1, description="points only: share of each crop's points held out"
+    )
+    monitor_crops: int = Field(
+        16, ge=1, description="fixed crops whose loss is reported before and after training"
+    )
+    checkpoint_interval: int = Field(25, ge=1, description="iterations between checkpoints")
+    log_interval: int = Field(10, ge=1, description="iterations between loss log lines")
+    seed: int = 0
+    device: str = "auto"
+    precision: Literal["auto", "fp32", "bf16"] = Field(
+        "auto", description="'auto': fp16 AMP on CUDA, fp32 on CPU; 'bf16': bf16 autocast anywhere"
+    )

@@ -11,6 +11,7 @@ METHOD_NAMES: tuple[str, ...] = (
     "nearest",
     "feature-nn",
     "feature-xy-nn",
+    "ssn",
     "plas-single",
     "plas-ensemble",
 )

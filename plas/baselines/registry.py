@@ -51,6 +51,16 @@ class MethodRegistry:
                     device=self.device, position_weight=weight, bandwidths=self.propagation.single,
                 )
             )
+        if name == "ssn":
+            from plas.baselines.ssn import ssn_superpixels
+
+            encoder = self._encoder()
+            return self._per_image(
+                lambda image, points: ssn_superpixels(
+                    image, points, encoder=encoder, config=self.propagation.engine,
+                    bandwidths=self.propagation.single, device=self.device,
+                )
+            )
         if name in ("plas-single", "plas-ensemble"):
             return self._engine(self.propagation.model_copy(update={"ensemble": name == "plas-ensemble"}))
         raise ValueError(f"unknown method {name!r}; known methods: {', '.join(METHOD_NAMES)}")

@@ -15,7 +15,7 @@ from importlib.metadata import entry_points
 from plas.version import __version__
 
 # Modules inside plas/cli that contribute sub-commands, in the order `plas --help` lists them.
-_LIBRARY_COMMAND_MODULES = ("engine", "data", "segment", "report")
+_LIBRARY_COMMAND_MODULES = ("engine", "data", "segment", "encoder", "report")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -77,6 +77,8 @@ def _register_benchmark(subparsers: argparse._SubParsersAction) -> None:
                         "side first (690 = EilatMixx at half resolution)")
     parser.add_argument("--seed", type=int, default=0, help="point sampling seed")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--weights", type=Path, help="encoder state dict for the PLAS, SSN and "
+                        "feature rows (e.g. from plas train-encoder; default: the catalog's)")
     parser.add_argument("--grid-images", type=int, default=3, help="images in the qualitative grid")
     parser.add_argument("--grid-points", type=int, help="points count shown in the grid (default: the largest)")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
@@ -115,8 +117,12 @@ def _benchmark(args: argparse.Namespace) -> int:
             print(f"plas benchmark: skipped {rejection}", file=sys.stderr)
         skipped += len(rejections)
         rejections.clear()
+        propagation = catalog.propagation_for(survey_id, data.labelset)
+        if args.weights is not None:
+            engine = propagation.engine.model_copy(update={"weights": args.weights})
+            propagation = propagation.model_copy(update={"engine": engine})
         registry = MethodRegistry(
-            propagation=catalog.propagation_for(survey_id, data.labelset), device=args.device,
+            propagation=propagation, device=args.device,
             batch_size=catalog.compute.batch_size,
         )
         print(f"{survey_id}: {len(data.images)} images, methods {', '.join(args.methods)}", file=sys.stderr)

@@ -66,9 +66,9 @@ def initial_centres(xy: torch.Tensor, features: torch.Tensor, grid: Grid) -> tor
     batch = features.shape[0]
     cells = grid.cell_of_pixels(features.device)  # [N]
     count = torch.bincount(cells, minlength=grid.num_cells).float()[:, None]  # [K, 1]
-    xy_sum = torch.zeros(grid.num_cells, 2, device=xy.device).index_add_(0, cells, xy)
+    xy_sum = torch.zeros(grid.num_cells, 2, device=xy.device, dtype=xy.dtype).index_add_(0, cells, xy)
     feature_sum = torch.zeros(
-        batch, grid.num_cells, features.shape[2], device=features.device
+        batch, grid.num_cells, features.shape[2], device=features.device, dtype=features.dtype
     ).index_add_(1, cells, features)
     return torch.cat((xy_sum.expand(batch, -1, -1), feature_sum), dim=2) / count
 

@@ -12,6 +12,8 @@ from typing import Any
 
 from plas.version import __version__
 
+SEGMENTER = "DeepLabV3Plus (segmentation-models-pytorch)"
+
 
 def card_path(checkpoint: Path) -> Path:
     """``best.pt`` -> ``best.card.json``."""
@@ -33,9 +35,10 @@ def build_card(
     parameters: dict[str, Any],
     metrics: dict[str, Any],
     class_names: list[str],
+    model: str = SEGMENTER,
 ) -> dict[str, Any]:
     return {
-        "model": "DeepLabV3Plus (segmentation-models-pytorch)",
+        "model": model,
         "checkpoint": checkpoint.name,
         "checkpoint_sha256": file_sha256(checkpoint),
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
