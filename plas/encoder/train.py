@@ -295,7 +295,7 @@ def _restore(path, config, propagation, data_hash, encoder, optimizer, scaler):
         changed.append("data")
     if changed:
         raise ValueError(
-            f"{path}: cannot resume, the {', '.join(changed)} differ from the checkpoint's; "
+            f"{path}: cannot resume, these differ from the checkpoint's: {', '.join(changed)}; "
             "use another output or resume=False"
         )
     encoder.load_state_dict(checkpoint["encoder"])
