@@ -3,16 +3,21 @@ crops and point splits they train on, and the SSN baseline on a synthetic image.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+import pandas as pd
 import pytest
 import torch
+from PIL import Image
 
 from plas.baselines.registry import MethodRegistry
 from plas.baselines.ssn import nearest_labelled
-from plas.config import MemberConfig, PropagationConfig
+from plas.cli import main
+from plas.config import EngineConfig, MemberConfig, PropagationConfig
 from plas.encoder.data import EncoderSample, draw_batch
 from plas.encoder.ssn import compactness_loss, label_loss, soft_superpixels
-from plas.engine.features import pixel_xy
+from plas.engine.features import build_encoder, pixel_xy
 from plas.engine.grid import grid_for
 from plas.labels import IGNORE
 from plas.labels.points import Points
@@ -175,3 +180,27 @@ def test_ssn_baseline_follows_a_colour_edge_off_the_grid() -> None:
     assert (result.mask == truth).mean() > 0.98
     wide = MethodRegistry().method("ssn")([image], [points])[0]
     assert (wide.mask == truth).mean() < (result.mask == truth).mean()
+
+
+def test_benchmark_weights_reach_the_ssn_and_plas_rows(eilat_dir: Path, tmp_path: Path) -> None:
+    """`plas benchmark --weights` changes the rows that use the encoder and no other."""
+    for sub in ("images", "masks"):
+        (tmp_path / sub).mkdir()
+    for name in ("1v6kubz3rj00.png", "LFT_0178.JPG01.png"):
+        image = Image.open(eilat_dir / "images" / name).convert("RGB")
+        image.resize((138, 92), Image.Resampling.BOX).save(tmp_path / "images" / name)
+        mask = Image.open(eilat_dir / "labels" / name)
+        mask.resize((138, 92), Image.Resampling.NEAREST).save(tmp_path / "masks" / name)
+    weights = tmp_path / "other-seed.pt"
+    torch.save(build_encoder(EngineConfig(seed=7)).state_dict(), weights)
+    args = ["benchmark", "--images", str(tmp_path / "images"), "--masks", str(tmp_path / "masks"),
+            "--labelset", str(eilat_dir / "legend.txt"), "--methods", "ssn,plas-single,nearest",
+            "--points", "25", "--grid-images", "0"]
+    assert main([*args, "--out", str(tmp_path / "random")]) == 0
+    assert main([*args, "--out", str(tmp_path / "weights"), "--weights", str(weights)]) == 0
+    random, loaded = (
+        pd.read_parquet(tmp_path / run / "benchmark.parquet").set_index("method")["miou"]
+        for run in ("random", "weights")
+    )
+    assert random["nearest"] == loaded["nearest"]
+    assert random["ssn"] != loaded["ssn"] and random["plas-single"] != loaded["plas-single"]

@@ -43,6 +43,11 @@ class CropBatch:
     source: torch.Tensor
     target: torch.Tensor
 
+    def crops(self, start: int, stop: int) -> CropBatch:
+        """Crops ``start`` to ``stop`` (exclusive) of the batch."""
+        part = slice(start, stop)
+        return CropBatch(self.images[part], self.classes[part], self.source[part], self.target[part])
+
 
 def check_samples(samples: Sequence[EncoderSample], labels: str) -> None:
     """Every sample has labels of the configured kind, of the image's size."""

@@ -166,7 +166,7 @@ def fit_encoder(
     # per-iteration loss of a few random crops is too noisy to show progress.
     monitor = draw_batch(prepared, side, config.monitor_crops, config.held_out_fraction,
                          config.seed, 0)
-    initial = initial if initial is not None else _monitor_loss(losses, monitor)
+    initial = initial if initial is not None else _monitor_loss(losses, monitor, config.batch_size)
     for iteration in range(resumed_from + 1, config.iterations + 1):
         started = time.perf_counter()
         batch = draw_batch(prepared, side, config.batch_size, config.held_out_fraction,
@@ -185,7 +185,7 @@ def fit_encoder(
         ):
             _save_checkpoint(checkpoint, encoder, optimizer, scaler, history, initial, config,
                              propagation, data_hash)
-    final = _monitor_loss(losses, monitor)
+    final = _monitor_loss(losses, monitor, config.batch_size)
     progress(f"loss on {config.monitor_crops} fixed crops: {initial:.4f} before, {final:.4f} after")
 
     state = {k: v.detach().cpu() for k, v in encoder.state_dict().items()}
@@ -248,9 +248,15 @@ def _log_line(history: list[IterationRecord], config: EncoderTrainConfig) -> str
     )
 
 
-def _monitor_loss(losses, batch: CropBatch) -> float:
+def _monitor_loss(losses, batch: CropBatch, chunk: int) -> float:
+    """Mean loss over the fixed crops, ``chunk`` crops per forward pass (memory stays that of
+    a training batch)."""
     with torch.no_grad():
-        return losses(batch)[0].item()
+        values = [
+            losses(batch.crops(start, start + chunk))[0].item()
+            for start in range(0, batch.images.shape[0], chunk)
+        ]
+    return sum(values) / len(values)
 
 
 def _metrics(history: list[IterationRecord], initial: float, final: float) -> dict[str, Any]:
