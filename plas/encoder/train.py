@@ -40,7 +40,7 @@ from plas.encoder.data import (
 )
 from plas.encoder.ssn import compactness_loss, label_loss, soft_superpixels, ssn_features
 from plas.engine.features import build_encoder
-from plas.engine.grid import grid_for
+from plas.engine.grid import Grid, grid_for
 from plas.segment.card import build_card, card_path, file_sha256, write_card
 from plas.segment.model import atomic_save, autocast, resolve_device, uses_grad_scaler
 from plas.version import __version__
@@ -150,18 +150,8 @@ def fit_encoder(
         progress(f"resuming {checkpoint} after iteration {len(history)}")
     resumed_from = len(history)
 
-    grid = grid_for(side, side, config.num_superpixels)
-    run_encoder = _autocast_call(encoder, device, config.precision)
-
-    def losses(batch: CropBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        features = ssn_features(batch.images.to(device), grid, run_encoder, propagation.engine,
-                                propagation.single).float()  # [B, N, D]
-        superpixels = soft_superpixels(features, grid, config.ssn_iterations)
-        label = label_loss(superpixels.assignment, batch.classes.to(device),
-                           batch.source.to(device), batch.target.to(device))
-        compact = compactness_loss(features, superpixels)
-        return label + config.compactness_weight * compact, label, compact
-
+    losses = _Objective(encoder, grid_for(side, side, config.num_superpixels), config,
+                        propagation, device)
     # Fixed crops (iteration 0's draw; training draws from 1 on) scored before and after: the
     # per-iteration loss of a few random crops is too noisy to show progress.
     monitor = draw_batch(prepared, side, config.monitor_crops, config.held_out_fraction,
@@ -191,29 +181,40 @@ def fit_encoder(
     state = {k: v.detach().cpu() for k, v in encoder.state_dict().items()}
     if weights is not None:
         atomic_save(state, weights)
-        card = build_card(
-            weights,
-            data={**(description or {}), "data_hash": data_hash, "images": len(samples),
-                  "labels": config.labels},
-            parameters=_parameters(config, propagation),
-            metrics=_metrics(history, initial, final),
-            class_names=list(class_names),
-            model=MODEL,
-        )
+        data = {**(description or {}), "data_hash": data_hash, "images": len(samples),
+                "labels": config.labels}
+        card = build_card(weights, data=data, parameters=_parameters(config, propagation),
+                          metrics=_metrics(history, initial, final),
+                          class_names=list(class_names), model=MODEL)
         write_card(weights, {**card, "cache_key": key})
     return EncoderTrainResult(state, weights, len(history), resumed_from, False, history, key,
                               initial, final)
 
 
-def _autocast_call(encoder: nn.Module, device: torch.device, precision: str):
-    """The encoder under mixed precision (fp16 AMP on CUDA for 'auto'); the superpixel
-    iterations after it run in float32. Contiguous input: on the CPU the convolutions' backward
-    pass is about 1.5x slower in the channels_last layout the engine's inference uses."""
-    def run(xylab: torch.Tensor) -> torch.Tensor:
-        with autocast(device, precision):
-            return encoder(xylab.contiguous())
+class _Objective:
+    """The SSN loss of a batch of crops: the encoder (under mixed precision: fp16 AMP on CUDA
+    for 'auto'), then the soft iterations and the losses in float32. Returns (total, label,
+    compactness)."""
 
-    return run
+    def __init__(self, encoder: nn.Module, grid: Grid, config: EncoderTrainConfig,
+                 propagation: PropagationConfig, device: torch.device) -> None:
+        self.encoder, self.grid, self.config = encoder, grid, config
+        self.propagation, self.device = propagation, device
+
+    def _encode(self, xylab: torch.Tensor) -> torch.Tensor:
+        # Contiguous input: on the CPU the convolutions' backward pass is about 1.5x slower in
+        # the channels_last layout that the engine's inference uses.
+        with autocast(self.device, self.config.precision):
+            return self.encoder(xylab.contiguous())
+
+    def __call__(self, batch: CropBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        features = ssn_features(batch.images.to(self.device), self.grid, self._encode,
+                                self.propagation.engine, self.propagation.single).float()
+        superpixels = soft_superpixels(features, self.grid, self.config.ssn_iterations)
+        label = label_loss(superpixels.assignment, batch.classes.to(self.device),
+                           batch.source.to(self.device), batch.target.to(self.device))
+        compact = compactness_loss(features, superpixels)
+        return label + self.config.compactness_weight * compact, label, compact
 
 
 def _parameters(config: EncoderTrainConfig, propagation: PropagationConfig) -> dict[str, Any]:
@@ -248,7 +249,7 @@ def _log_line(history: list[IterationRecord], config: EncoderTrainConfig) -> str
     )
 
 
-def _monitor_loss(losses, batch: CropBatch, chunk: int) -> float:
+def _monitor_loss(losses: _Objective, batch: CropBatch, chunk: int) -> float:
     """Mean loss over the fixed crops, ``chunk`` crops per forward pass (memory stays that of
     a training batch)."""
     with torch.no_grad():
