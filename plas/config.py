@@ -159,7 +159,8 @@ class EncoderTrainConfig(Strict):
         0.1, ge=0, description="weight of the compactness loss against label reconstruction"
     )
     held_out_fraction: float = Field(
-        0.5, gt=0, lt=1, description="points only: share of each crop's points held out"
+        0.5, gt=0, le=0.5, description="points only: share of a crop's points held out; "
+        "floor(1 / share) disjoint parts are held out in turn (0.5: each half from the other)"
     )
     monitor_crops: int = Field(
         16, ge=1, description="fixed crops whose loss is reported before and after training"

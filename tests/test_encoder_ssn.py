@@ -139,15 +139,24 @@ def test_point_crops_split_input_from_held_out_afresh_each_iteration() -> None:
     sample = EncoderSample(np.zeros((40, 60, 3), np.uint8), Points(rows, cols, rows % 3))
     first = draw_batch([sample], 32, 3, 0.25, seed=5, iteration=1)
     assert first.images.shape == (3, 32, 32, 3)
-    assert not (first.source & first.target).any()
+    assert first.source.shape == first.target.shape == (4, 3, 32 * 32)  # 4 parts of a quarter
     labelled = first.classes != IGNORE
-    assert ((first.source | first.target) == labelled).all()
-    held = first.target.sum(dim=1).double() / labelled.sum(dim=1)
-    assert ((held - 0.25).abs() < 0.05).all()
+    for source, target in zip(first.source, first.target):
+        assert not (source & target).any()
+        assert ((source | target) == labelled).all()  # each part: every other point goes in
+        held = target.sum(dim=1).double() / labelled.sum(dim=1)
+        assert ((held - 0.25).abs() < 0.05).all()
+    assert (first.target.sum(dim=0) <= 1).all()  # no point is held out twice
     again = draw_batch([sample], 32, 3, 0.25, seed=5, iteration=1)
     assert torch.equal(again.target, first.target) and torch.equal(again.images, first.images)
     later = draw_batch([sample], 32, 3, 0.25, seed=5, iteration=2)
     assert not torch.equal(later.target, first.target)
+    dense = EncoderSample(np.zeros((40, 60, 3), np.uint8), np.where(rng.random((40, 60)) < 0.1,
+                                                                    IGNORE, 1).astype(np.uint8))
+    whole = draw_batch([dense], 32, 2, 0.25, seed=5, iteration=1)
+    assert whole.source.shape == (1, 2, 32 * 32)
+    assert torch.equal(whole.source[0], whole.classes != IGNORE)
+    assert torch.equal(whole.target, whole.source)
 
 
 def test_nearest_labelled_superpixel_gives_unlabelled_ones_a_class() -> None:

@@ -1,12 +1,16 @@
 """Encoder training samples held in memory, and the seeded random crops drawn from them.
 
 Crops of iteration ``i`` come from a generator seeded by (seed, i), so a resumed run draws what
-an uninterrupted one would have drawn, and so does the held-out split of the points.
+an uninterrupted one would have drawn, and so does the held-out split of the points. Points are
+split into several disjoint held-out parts at once (two halves at the default 0.5), each
+predicted from all the other points: the encoder pass is the expensive part and is shared, so
+every point is scored each iteration for the price of one split.
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -35,8 +39,9 @@ class EncoderSample:
 
 @dataclass(frozen=True)
 class CropBatch:
-    """``images`` uint8 [B, S, S, 3]; per pixel ``classes`` int64 [B, S * S] (255 = none),
-    ``source`` and ``target`` bool [B, S * S]: where labels go in and where they are scored."""
+    """``images`` uint8 [B, S, S, 3]; per pixel ``classes`` int64 [B, S * S] (255 = none);
+    ``source`` and ``target`` bool [P, B, S * S]: per part P of the split, where labels go in
+    and where they are scored (dense masks: one part, both every labelled pixel)."""
 
     images: torch.Tensor
     classes: torch.Tensor
@@ -46,7 +51,8 @@ class CropBatch:
     def crops(self, start: int, stop: int) -> CropBatch:
         """Crops ``start`` to ``stop`` (exclusive) of the batch."""
         part = slice(start, stop)
-        return CropBatch(self.images[part], self.classes[part], self.source[part], self.target[part])
+        return CropBatch(self.images[part], self.classes[part], self.source[:, part],
+                         self.target[:, part])
 
 
 def check_samples(samples: Sequence[EncoderSample], labels: str) -> None:
@@ -100,6 +106,11 @@ def crop_side(samples: Sequence[EncoderSample], crop_size: int) -> int:
     return min([crop_size] + [min(s.image.shape[:2]) for s in samples])
 
 
+def held_out_parts(held_out_fraction: float) -> int:
+    """How many disjoint held-out parts of that share one split of the points yields."""
+    return max(1, math.floor(1 / held_out_fraction + 1e-9))
+
+
 def draw_batch(
     samples: Sequence[EncoderSample],
     side: int,
@@ -110,6 +121,7 @@ def draw_batch(
 ) -> CropBatch:
     """``batch_size`` random ``side``-square crops for ``iteration`` (see the module doc)."""
     rng = np.random.default_rng([seed, iteration])
+    parts = held_out_parts(held_out_fraction)
     images, classes, sources, targets = [], [], [], []
     for _ in range(batch_size):
         sample = samples[int(rng.integers(len(samples)))]
@@ -117,40 +129,43 @@ def draw_batch(
         top, left = int(rng.integers(height - side + 1)), int(rng.integers(width - side + 1))
         images.append(sample.image[top : top + side, left : left + side])
         if isinstance(sample.labels, Points):
-            crop, source, target = _point_crop(sample.labels, top, left, side, held_out_fraction, rng)
+            crop, source, target = _point_crop(sample.labels, top, left, side,
+                                               held_out_fraction, parts, rng)
         else:
-            crop = sample.labels[top : top + side, left : left + side]
-            source = target = crop != IGNORE
+            crop = sample.labels[top : top + side, left : left + side].reshape(-1)
+            source = target = (crop != IGNORE)[None]  # one part: every labelled pixel
         classes.append(crop)
         sources.append(source)
         targets.append(target)
-
-    def stack(arrays: list[np.ndarray]) -> torch.Tensor:
-        return torch.from_numpy(np.stack(arrays).reshape(batch_size, -1))
-
     return CropBatch(
         images=torch.from_numpy(np.stack(images)),
-        classes=stack(classes).long(),
-        source=stack(sources),
-        target=stack(targets),
+        classes=torch.from_numpy(np.stack(classes)).long(),
+        source=torch.from_numpy(np.stack(sources, axis=1)),
+        target=torch.from_numpy(np.stack(targets, axis=1)),
     )
 
 
-def _point_crop(points: Points, top: int, left: int, side: int, fraction: float,
+def _point_crop(points: Points, top: int, left: int, side: int, fraction: float, parts: int,
                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Label map of the points inside the crop, and a fresh split of them into input and held
-    out (one point per pixel; a crop with a single point only feeds it in)."""
+    """Flat label map of the points inside the crop (one point per pixel), and a fresh split:
+    the shuffled points cut into ``parts`` held-out parts of ``fraction`` of them, each part's
+    input being every other point (so at 0.5 both halves are predicted from each other). A
+    crop with a single point only feeds it in. Input and held-out masks are [parts, S * S]."""
     rows, cols = points.rows - top, points.cols - left
     inside = (rows >= 0) & (rows < side) & (cols >= 0) & (cols < side)
     pixels, first = np.unique(rows[inside] * side + cols[inside], return_index=True)
-    classes = points.classes[inside][first]
-    order = rng.permutation(len(pixels))
+    labels = np.full(side * side, IGNORE, np.uint8)
+    labels[pixels] = points.classes[inside][first]
     count = len(pixels)
     held = min(max(round(fraction * count), 1), count - 1) if count >= 2 else 0
-    labels = np.full(side * side, IGNORE, np.uint8)
-    labels[pixels] = classes
-    target = np.zeros(side * side, bool)
-    target[pixels[order[:held]]] = True
-    source = np.zeros(side * side, bool)
-    source[pixels[order[held:]]] = True
-    return labels.reshape(side, side), source.reshape(side, side), target.reshape(side, side)
+    order = pixels[rng.permutation(count)]
+    target = np.zeros((parts, side * side), bool)
+    source = np.zeros((parts, side * side), bool)
+    for part in range(parts):
+        chosen = order[part * held : (part + 1) * held]
+        if len(chosen) == 0:
+            break
+        target[part, chosen] = True
+        source[part, pixels] = True
+        source[part, chosen] = False
+    return labels, source, target

@@ -211,8 +211,11 @@ class _Objective:
         features = ssn_features(batch.images.to(self.device), self.grid, self._encode,
                                 self.propagation.engine, self.propagation.single).float()
         superpixels = soft_superpixels(features, self.grid, self.config.ssn_iterations)
-        label = label_loss(superpixels.assignment, batch.classes.to(self.device),
-                           batch.source.to(self.device), batch.target.to(self.device))
+        parts = batch.source.shape[0]  # every part scored against the same assignment
+        label = label_loss(superpixels.assignment.repeat(parts, 1, 1),
+                           batch.classes.to(self.device).repeat(parts, 1),
+                           batch.source.flatten(0, 1).to(self.device),
+                           batch.target.flatten(0, 1).to(self.device))
         compact = compactness_loss(features, superpixels)
         return label + self.config.compactness_weight * compact, label, compact
 
