@@ -151,8 +151,13 @@ class EncoderTrainConfig(Strict):
     scale: float = Field(0.5, gt=0, le=1, description="images are resized by this first")
     crop_size: int = Field(128, ge=16, description="square random crop side (scaled pixels)")
     batch_size: int = Field(4, ge=1, description="crops per iteration")
-    iterations: int = Field(200, ge=1, description="optimiser steps")
-    learning_rate: float = Field(1e-4, gt=0, description="Adam; SSN's own rate")
+    iterations: int = Field(
+        150, ge=1, description="optimiser steps; 150 of 4 crops of 128 px take about 5 minutes "
+        "of one CPU core (2.1 s each)"
+    )
+    learning_rate: float = Field(
+        3e-4, gt=0, description="Adam; SSN uses 1e-4 over 500k steps, a short refinement needs more"
+    )
     num_superpixels: int = Field(16, ge=1, description="superpixels per crop (grid_for)")
     ssn_iterations: int = Field(5, ge=1, description="soft k-means iterations; SSN trains with 5")
     compactness_weight: float = Field(

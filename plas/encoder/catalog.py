@@ -48,7 +48,7 @@ class EncoderImages:
             "classes": list(self.class_names),
         }
         if self.points is not None:
-            columns = ["image_id", "row", "column", "class_index"]
+            columns = ["survey", "image_id", "row", "column", "class_index"]
             ordered = self.points[columns].sort_values(columns, ignore_index=True)
             payload["points"] = hashlib.sha256(
                 pd.util.hash_pandas_object(ordered, index=False).to_numpy().tobytes()
@@ -73,8 +73,9 @@ def encoder_images(
         rows = rows[[store.has(r.survey, r.image_id, kind="ground_truth") for r in rows.itertuples()]]
     else:
         points = pd.concat([read_points(root, s.id) for s in surveys], ignore_index=True)
-        points = points[points["image_id"].isin(rows["image_id"])]
-        rows = rows[rows["image_id"].isin(points["image_id"])]
+        keys = ["survey", "image_id"]
+        points = points.merge(rows[keys].drop_duplicates(), on=keys)
+        rows = rows.merge(points[keys].drop_duplicates(), on=keys)
     if rows.empty:
         raise ValueError(
             f"no train-split image of surveys {list(survey_ids)} has "
@@ -89,16 +90,18 @@ def load_samples(images: EncoderImages, root: str) -> list[EncoderSample]:
     from plas.images import read_image
     from plas.store.masks import MaskStore
 
-    by_image = images.points.groupby("image_id") if images.points is not None else None
+    dense = images.points is None
+    store = MaskStore(root) if dense else None
+    by_image = None if dense else images.points.groupby(["survey", "image_id"])
     samples = []
     for row in images.rows.itertuples():
-        if by_image is not None:
-            group = by_image.get_group(row.image_id)
-            labels: np.ndarray | Points = Points(
+        if dense:
+            labels: np.ndarray | Points = store.read(row.survey, row.image_id, kind="ground_truth")[0]
+        else:
+            group = by_image.get_group((row.survey, row.image_id))
+            labels = Points(
                 group["row"].to_numpy(), group["column"].to_numpy(), group["class_index"].to_numpy()
             )
-        else:
-            labels = MaskStore(root).read(row.survey, row.image_id, kind="ground_truth")[0]
         samples.append(EncoderSample(read_image(row.uri), labels, row.name))
     return samples
 
