@@ -31,7 +31,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--labels", choices=("dense", "points"), required=True,
                         help="dense: the surveys' dense masks; points: their point labels only")
     parser.add_argument("--out", type=Path, required=True, help="weights file to write (.pt)")
-    parser.add_argument("--iterations", type=int, help="optimiser steps (default 150: about 5 minutes on one CPU core)")
+    parser.add_argument("--iterations", type=int,
+                        help="optimiser steps (default 150: about 5 minutes on one CPU core)")
     parser.add_argument("--crop-size", type=int, help="square crop side in scaled pixels")
     parser.add_argument("--batch-size", type=int, help="crops per step")
     parser.add_argument("--learning-rate", type=float)
