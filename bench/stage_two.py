@@ -26,7 +26,6 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
-import hashlib  # noqa: E402
 import logging  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -35,6 +34,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from plas.cache_keys import cache_key  # noqa: E402
 from plas.config import EngineConfig, PropagationConfig, TrainConfig  # noqa: E402
 from plas.labels.labelset import read_labelset  # noqa: E402
 from plas.labels.masks import read_index_mask, sample_points  # noqa: E402
@@ -80,8 +80,7 @@ def propagated_samples(
 
     engine = EngineConfig(max_side=args.propagation_max_side or None, seed=args.seed)
     config = PropagationConfig(engine=engine)
-    key = hashlib.sha256(f"{config.model_dump_json()}|{args.points}".encode()).hexdigest()[:12]
-    cache = args.out / f"propagated-{key}"
+    cache = args.out / cache_key("propagated", config, args.points)[:30]
     missing = [s for s in train if not (cache / s.name).is_file()]
     encoder = build_encoder(engine, args.device) if missing else None
     seconds = 0.0

@@ -29,7 +29,12 @@ class BenchmarkParams(SurveyParams):
 @task(name="run-benchmark", cache_policy=NO_CACHE)
 def benchmark_task(params: BenchmarkParams) -> dict[str, Any]:
     """Load the survey's images and dense masks, run every method, write the outputs."""
-    from plas.report.benchmark import load_benchmark_data, run_benchmark, table_markdown, write_benchmark
+    from plas.report.benchmark import (
+        load_benchmark_data,
+        run_benchmark,
+        table_markdown,
+        write_benchmark,
+    )
 
     logger = get_run_logger()
     catalog = load_catalog(params.catalog)

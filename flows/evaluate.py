@@ -6,8 +6,6 @@ run that did not retrain does not re-score.
 
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
@@ -19,8 +17,8 @@ from pydantic import Field
 from flows import runtime
 from flows.params import FlowParams
 from flows.retry import is_transient
+from plas.cache_keys import cache_key
 from plas.catalog import load_catalog
-from plas.version import __version__
 
 
 class EvaluateParams(FlowParams):
@@ -35,8 +33,7 @@ def _evaluation_key(context: Any, parameters: dict[str, Any]) -> str:
         [entry.survey, entry.split, entry.ground_truth, sorted(str(s.image_id or s.name) for s in entry.samples)]
         for entry in sets
     )
-    payload = json.dumps([parameters["model_sha256"], identity, __version__]).encode()
-    return "plas-evaluate-" + hashlib.sha256(payload).hexdigest()
+    return cache_key("evaluate", parameters["model_sha256"], identity)
 
 
 @task(

@@ -7,7 +7,6 @@ predicted are skipped, so a retry or a grown survey only predicts what is missin
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Any
 
@@ -19,8 +18,8 @@ from pydantic import Field
 from flows import runtime
 from flows.params import SurveyParams
 from flows.retry import is_transient
+from plas.cache_keys import cache_key
 from plas.catalog import load_catalog
-from plas.version import __version__
 
 
 class PredictParams(SurveyParams):
@@ -28,8 +27,7 @@ class PredictParams(SurveyParams):
 
 
 def _prediction_key(context: Any, parameters: dict[str, Any]) -> str:
-    payload = "\n".join([parameters["model_sha256"], parameters["survey"], *parameters["image_ids"], __version__])
-    return "plas-predict-" + hashlib.sha256(payload.encode()).hexdigest()
+    return cache_key("predict", parameters["model_sha256"], parameters["survey"], parameters["image_ids"])
 
 
 @task(

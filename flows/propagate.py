@@ -17,7 +17,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from prefect import flow, get_run_logger, task
-from prefect.artifacts import create_progress_artifact, create_table_artifact, update_progress_artifact
+from prefect.artifacts import (
+    create_progress_artifact,
+    create_table_artifact,
+    update_progress_artifact,
+)
 from prefect.cache_policies import CacheKeyFnPolicy
 from prefect.futures import as_completed
 from prefect.task_runners import ThreadPoolTaskRunner
@@ -27,12 +31,19 @@ from pydantic import BaseModel
 from flows import runtime
 from flows.params import PropagateParams
 from flows.retry import is_transient
-from flows.worker import EncoderPlugin, ImageJob, ImageOutcome, Shard, image_key, plugin_name, propagate_shard
+from flows.worker import (
+    EncoderPlugin,
+    ImageJob,
+    ImageOutcome,
+    Shard,
+    image_key,
+    plugin_name,
+    propagate_shard,
+)
 from plas.catalog import Catalog, load_catalog
 from plas.quarantine import Rejection
 from plas.store import parquet
 from plas.store.masks import MaskStore, labelset_attrs
-from plas.version import __version__
 
 # Prefect threads that wait on Dask futures; more than any cluster here has task slots, so Dask,
 # not the thread pool, decides what runs when.
@@ -57,7 +68,7 @@ class PropagationSummary(BaseModel):
 
 
 def _shard_cache_key(context: Any, parameters: dict[str, Any]) -> str:
-    return "plas-propagate-" + parameters["shard"].key
+    return parameters["shard"].key
 
 
 @task(
@@ -100,7 +111,7 @@ def image_jobs(catalog: Catalog, survey: str) -> list[ImageJob]:
                 rows=columns[0],
                 cols=columns[1],
                 classes=columns[2],
-                key=image_key(image.image_id, columns, config, __version__),
+                key=image_key(image.image_id, columns, config),
             )
         )
     return jobs

@@ -70,14 +70,13 @@ def _metrics_lines(evaluation: dict[str, Any] | None) -> list[str]:
 
 
 def _overlay_lines(catalog: Catalog, survey: str) -> list[str]:
+    from flows.propagate import mask_store_root
     from plas.images import read_image, write_png
     from plas.labels.labelset import LabelSet
     from plas.labels.points import Points
     from plas.report.overlay import overlay_panels, palette_for
     from plas.store import parquet
     from plas.store.masks import MaskStore
-
-    from flows.propagate import mask_store_root
 
     root = catalog.storage.root
     store = MaskStore(mask_store_root(catalog))

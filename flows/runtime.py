@@ -13,7 +13,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import importlib.util
 import logging
 import os
@@ -24,6 +23,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 from distributed import Client
+
+from plas.cache_keys import stable_hash
 
 SCHEDULER_ENV = "PLAS_DASK_SCHEDULER"
 RESULT_STORAGE_ENV = "PLAS_RESULT_STORAGE"
@@ -174,7 +175,7 @@ def result_storage(storage_root: str) -> Path | Any:
     from prefect.filesystems import RemoteFileSystem
 
     block = RemoteFileSystem(basepath=location)
-    name = "plas-results-" + hashlib.sha256(location.encode()).hexdigest()[:12]
+    name = "plas-results-" + stable_hash(location)[:12]
     block.save(name, overwrite=True)
     return RemoteFileSystem.load(name)
 

@@ -9,7 +9,6 @@ daemonic worker processes; put the Prefect worker on a GPU host to train on a GP
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Any
 
@@ -21,13 +20,12 @@ from flows import runtime
 from flows.evaluate import evaluate_task
 from flows.params import TrainParams
 from flows.retry import is_transient
+from plas.cache_keys import cache_key
 from plas.catalog import load_catalog
-from plas.version import __version__
 
 
 def training_key(dataset_hash: str, config_json: str) -> str:
-    payload = f"{dataset_hash}\n{config_json}\n{__version__}".encode()
-    return "plas-train-" + hashlib.sha256(payload).hexdigest()
+    return cache_key("train", dataset_hash, config_json)
 
 
 def _train_cache_key(context: Any, parameters: dict[str, Any]) -> str:

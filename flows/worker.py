@@ -7,7 +7,6 @@ pixels and masks never pass through the flow process. Each worker builds the enc
 
 from __future__ import annotations
 
-import hashlib
 import os
 import time
 from dataclasses import dataclass, field
@@ -16,6 +15,7 @@ from typing import Any, Literal
 import numpy as np
 from distributed import WorkerPlugin, get_worker
 
+from plas.cache_keys import cache_key
 from plas.config import EngineConfig, PropagationConfig
 
 ImageStatus = Literal["computed", "already_stored", "quarantined", "no_points"]
@@ -50,10 +50,7 @@ class Shard:
     def key(self) -> str:
         """Determined by the survey, the store and each image's key (content, points, config,
         code version); never by the run."""
-        digest = hashlib.sha256(f"{self.survey}\n{self.store_root}\n".encode())
-        for job in self.jobs:
-            digest.update(job.key.encode())
-        return digest.hexdigest()
+        return cache_key("propagate", self.survey, self.store_root, [job.key for job in self.jobs])
 
 
 @dataclass(frozen=True)
@@ -66,16 +63,13 @@ class ImageOutcome:
     uri: str = ""
 
 
-def image_key(image_id: str, points: tuple[np.ndarray, np.ndarray, np.ndarray], config: PropagationConfig, version: str) -> str:
+def image_key(image_id: str, points: tuple[np.ndarray, np.ndarray, np.ndarray], config: PropagationConfig) -> str:
     """The cache key of one mask: image content hash, its points, the configuration, the code."""
-    digest = hashlib.sha256(f"{image_id}\n{version}\n{config.model_dump_json()}\n".encode())
-    for column in points:
-        digest.update(np.ascontiguousarray(column, dtype=np.int32).tobytes())
-    return digest.hexdigest()
+    return cache_key("mask", image_id, config, *(np.asarray(c, dtype=np.int32) for c in points))
 
 
 def plugin_name(engine: EngineConfig) -> str:
-    return "plas-encoder-" + hashlib.sha256(engine.model_dump_json().encode()).hexdigest()[:12]
+    return cache_key("encoder", engine)[:25]
 
 
 class EncoderPlugin(WorkerPlugin):

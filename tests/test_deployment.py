@@ -156,7 +156,7 @@ def test_deployment_run_on_a_real_server(tmp_path, suim_dir):
     deployment run`: the run completes and its masks are in Zarr and its rows in Parquet."""
     import re
 
-    from test_flows import SURVEY, write_catalog
+    from support.suim import SURVEY, write_catalog
 
     from plas.catalog import load_catalog
     from plas.store import parquet

@@ -21,7 +21,7 @@ from plas.segment.data import folder_samples, load_mask, split_by_group
 from plas.segment.evaluate import evaluate_segmenter
 from plas.segment.model import read_checkpoint
 from plas.segment.train import EpochRecord, SegmentationData, _Progress, _update, train_segmenter
-from plas.version import __version__
+from plas.version import code_version
 
 # Tiles downscaled to 138x92 and 64-pixel crops: a resnet18 epoch takes about a second on 2 cores.
 TINY = dict(
@@ -113,7 +113,7 @@ def test_killed_training_resumes_and_evaluates(eilat_dir: Path, tmp_path: Path) 
 
     # Model cards beside both checkpoints.
     card = read_card(result.last_checkpoint)
-    assert card["code_version"] == __version__
+    assert card["code_version"] == code_version()
     assert card["data"]["train_images"] == 4 and card["data"]["validation_images"] == 4
     assert card["parameters"]["encoder"] == "resnet18"
     assert card["metrics"]["epoch"] == epochs

@@ -17,7 +17,7 @@ from plas.config import PropagationConfig
 from plas.labels.labelset import LabelSet
 from plas.store import parquet
 from plas.store.masks import MaskStore, export_masks
-from plas.version import __version__
+from plas.version import code_version
 
 LABELS = LabelSet.from_codes(["Sand", "Porit", "CCA"])
 
@@ -46,7 +46,7 @@ def test_write_read_layout_and_attributes(tmp_path):
     group = zarr.open_group(str(tmp_path / "masks.zarr"), mode="r")
     node = group[location]
     assert node.attrs["complete"] is True
-    assert node.attrs["code_version"] == __version__
+    assert node.attrs["code_version"] == code_version()
     assert node.attrs["labelset"]["codes"] == ["Sand", "Porit", "CCA"]
     assert node.attrs["parameters"]["engine"]["num_superpixels"] == 100
     assert node.attrs["method"] == "plas-ensemble" and "written_at" in node.attrs

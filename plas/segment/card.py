@@ -10,7 +10,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from plas.version import __version__
+from plas.version import code_version
 
 
 def card_path(checkpoint: Path) -> Path:
@@ -39,7 +39,7 @@ def build_card(
         "checkpoint": checkpoint.name,
         "checkpoint_sha256": file_sha256(checkpoint),
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
-        "code_version": __version__,
+        "code_version": code_version(),
         "classes": class_names,
         "data": data,
         "parameters": parameters,

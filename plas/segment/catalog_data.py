@@ -8,8 +8,6 @@ against the held-out point labels of its validation/test images where it has onl
 
 from __future__ import annotations
 
-import hashlib
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +16,9 @@ from typing import Literal
 import numpy as np
 import pandas as pd
 
+from plas.cache_keys import stable_hash
 from plas.catalog import Catalog, Survey, assign_splits, split_keys
+from plas.segment.card import file_sha256
 from plas.segment.data import PointMask, Sample
 from plas.segment.evaluate import GroundTruth
 from plas.segment.train import SegmentationData
@@ -193,7 +193,7 @@ def evaluation_sets(catalog: Catalog, *, split: str | None = None) -> list[Evalu
 def catalog_version(catalog: Catalog) -> dict[str, str | None]:
     """Which catalogue: its file and the SHA-256 of its bytes (None when built in memory)."""
     source = catalog.source_file
-    digest = hashlib.sha256(Path(source).read_bytes()).hexdigest() if source else None
+    digest = file_sha256(Path(source)) if source else None
     return {"catalog": str(source) if source else None, "catalog_sha256": digest}
 
 
@@ -211,4 +211,4 @@ def dataset_hash(data: SegmentationData) -> str:
         "validation": sorted(identity(s) for s in data.validation),
         "classes": list(data.class_names),
     }
-    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+    return stable_hash(payload)

@@ -35,7 +35,7 @@ from plas.segment.model import (
     uses_grad_scaler,
 )
 from plas.segment.predict import InferenceSettings
-from plas.version import __version__
+from plas.version import code_version
 
 log = logging.getLogger(__name__)
 
@@ -244,7 +244,7 @@ def _save(out_dir, model, optimizer, scaler, progress, config, data, improved) -
     model_state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     meta = {
         "format": CHECKPOINT_FORMAT,
-        "code_version": __version__,
+        "code_version": code_version(),
         "config": config.model_dump(mode="json"),
         "num_classes": data.num_classes,
         "class_names": list(data.class_names),

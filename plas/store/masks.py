@@ -47,7 +47,7 @@ from zarr.errors import ContainsGroupError
 from plas.labels import IGNORE
 from plas.labels.labelset import LabelSet
 from plas.store.parquet import CATALOG_DIR, SCHEMA_VERSION, filesystem
-from plas.version import __version__
+from plas.version import code_version
 
 LAYOUT_VERSION = "1"
 KINDS = ("propagated", "predicted", "ground_truth")
@@ -166,7 +166,7 @@ class MaskStore:
             **user,
             "method": user.get("method", "unspecified"),
             "parameters": user.get("parameters", {}),
-            "code_version": __version__,
+            "code_version": code_version(),
             "written_at": written_at.isoformat(),
             "height": height,
             "width": width,
@@ -221,7 +221,7 @@ class MaskStore:
                 "width": [meta["width"]],
                 "has_agreement": [meta["has_agreement"]],
                 "method": [str(meta["method"])],
-                "code_version": [__version__],
+                "code_version": [code_version()],
                 "written_at": [written_at],
             },
             schema=INDEX_SCHEMA,

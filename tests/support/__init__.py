@@ -1,0 +1,1 @@
+"""Harness code shared by the tests (surveys, servers, clusters); not tests themselves."""
