@@ -18,14 +18,23 @@ from typing import Annotated, Any, Literal
 import numpy as np
 import pandas as pd
 import yaml
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import BeforeValidator, Field, ValidationError, field_validator, model_validator
 
 from plas.config import PropagationConfig, Strict, TrainConfig
 from plas.labels import IGNORE
 from plas.labels.labelset import LabelSet, read_labelset
+from plas.yaml12 import load_yaml
 
 SURVEY_ID = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"  # used as a folder / partition name
 SPLITS = ("train", "validation", "test")
+
+
+def _code_text(value: Any) -> Any:
+    """A label code written as a bare number (``- 1``) is the code ``"1"``; booleans stay errors."""
+    return str(value) if isinstance(value, int) and not isinstance(value, bool) else value
+
+
+LabelCode = Annotated[str, BeforeValidator(_code_text)]
 
 
 class CatalogError(ValueError):
@@ -71,7 +80,7 @@ class PointsSource(Strict):
 
 
 class LabelEntry(Strict):
-    code: str
+    code: LabelCode
     name: str | None = None
     colour: tuple[int, int, int] | None = None
 
@@ -81,7 +90,7 @@ class LabelsetSource(Strict):
 
     format: Literal["coralnet", "index_names", "list"]
     path: str | None = None
-    labels: tuple[str | LabelEntry, ...] | None = None
+    labels: tuple[LabelCode | LabelEntry, ...] | None = None
 
     @model_validator(mode="after")
     def _given(self) -> LabelsetSource:
@@ -116,9 +125,11 @@ class SamplePoints(Strict):
 class LabelRules(Strict):
     """Labels a programme does not want as classes."""
 
-    exclude: tuple[str, ...] = Field((), description="codes whose points are dropped, e.g. Off")
-    merge: dict[str, str] = Field({}, description="code -> code it is merged into")
-    fallback: str | None = Field(
+    exclude: tuple[LabelCode, ...] = Field(
+        (), description="codes whose points are dropped, e.g. Off"
+    )
+    merge: dict[LabelCode, LabelCode] = Field({}, description="code -> code it is merged into")
+    fallback: LabelCode | None = Field(
         None, description="class code for superpixels without points (default: most similar)"
     )
 
@@ -420,7 +431,7 @@ def load_catalog(path: str | Path) -> Catalog:
     """Read and validate ``catalog.yaml``; errors name the file, the key and what was expected."""
     path = Path(path).expanduser().resolve()
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        data = load_yaml(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise CatalogError(f"{path}: no such catalog file") from None
     except yaml.YAMLError as error:

@@ -398,3 +398,54 @@ def test_corrupt_and_cut_archives_are_quarantined(tmp_path):
     report = ingest_survey(catalog, "broken")
     assert report.images_added == 0 and "unreadable zip" in report.rejections[0].reason
     assert len(read_quarantine(catalog.storage.root, "broken")) == 1
+
+
+YAML_11_CODES = ("Off", "On", "Yes", "No", "NA", "1", "01")
+
+
+def test_codes_yaml_11_reads_as_booleans_or_numbers_stay_strings(tmp_path, suim_dir):
+    """Label codes are written bare in the catalogue, as a user would; they reach the label
+    rules, the label set and the stored points as the strings they are."""
+    (tmp_path / "images").mkdir()
+    stems = sorted(p.stem for p in (suim_dir / "images").glob("*.jpg"))[:2]
+    rows = ["image,row,column,label"]
+    for stem in stems:
+        shutil.copy(suim_dir / "images" / f"{stem}.jpg", tmp_path / "images")
+        rows += [f"{stem}.jpg,{10 + 20 * i},{15 + 30 * i},{c}" for i, c in enumerate(YAML_11_CODES)]
+    (tmp_path / "points.csv").write_text("\n".join(rows) + "\n")
+    catalog_path = tmp_path / "catalog.yaml"
+    catalog_path.write_text(
+        f"storage: {{root: {tmp_path / 'var'}}}\n"
+        "surveys:\n"
+        "  - id: codes\n"
+        "    images: images\n"
+        "    points: {format: csv, path: points.csv}\n"
+        "    labelset: {format: list, labels: [Off, On, Yes, No, NA, 1, 01]}\n"
+        "    labels: {exclude: [Off], merge: {Yes: On}}\n"
+    )
+    catalog = load_catalog(catalog_path)
+    rules = catalog.survey("codes").labels
+    assert rules.exclude == ("Off",) and rules.merge == {"Yes": "On"}
+    report = ingest_survey(catalog, "codes")
+    assert (report.images_added, report.points_added, report.points_excluded) == (2, 12, 2)
+    points = read_points(catalog.storage.root, "codes")
+    assert sorted(points["label_code"].unique()) == sorted(["On", "No", "NA", "1", "01"])
+    assert list(read_labelset(catalog.storage.root, "codes").codes) == ["On", "No", "NA", "1", "01"]
+
+
+def test_readme_catalogue_example_ingests_as_written(tmp_path, moorea_dir):
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    example = readme.split("```yaml\n", 1)[1].split("```", 1)[0]
+    assert "labels: {exclude: [Off]}" in example
+    catalog_path = tmp_path / "catalog.yaml"
+    catalog_path.write_text(
+        example.replace("../shared/data/moorea-coralnet", str(moorea_dir))
+        .replace("../shared/data/eilatmixx", str(moorea_dir.parent / "eilatmixx"))
+        .replace("root: ./var", f"root: {tmp_path / 'var'}")
+    )
+    catalog = load_catalog(catalog_path)
+    assert catalog.survey("moorea-2008").labels.exclude == ("Off",)
+    report = ingest_survey(catalog, "moorea-2008")
+    assert report.images_added == 21 and report.points_excluded > 0
+    assert report.points_added + report.points_excluded == 4200
+    assert "Off" not in set(read_points(catalog.storage.root, "moorea-2008")["label_code"])
