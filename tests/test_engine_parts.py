@@ -21,6 +21,7 @@ from plas.engine.features import (
     standardise,
 )
 from plas.engine.grid import grid_for
+from plas.engine.pipeline import cuda_precision
 from plas.engine.propagate import segment_centroids, segment_classes, segment_means
 from plas.engine.superpixels import (
     PointFeatures,
@@ -218,21 +219,20 @@ def test_a_point_at_the_origin_counts_in_the_conflict_loss():
 # --- assignment ---------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("upsampled", [False, True])
-def test_tiled_assignment_equals_the_full_argmax(upsampled):
-    height, width = (70, 101)
-    low_h, low_w = (35, 50) if upsampled else (height, width)
+def _check_tiled_assignment(height: int, width: int, upsampled: bool, device: str) -> None:
+    low_h, low_w = (height // 2, width // 2) if upsampled else (height, width)
     grid = grid_for(low_h, low_w, 100)
     assert grid.num_cells > CANDIDATES
-    features = _features(low_h, low_w, channels=5, seed=1)[0] * 2
-    xy = pixel_xy(grid, "cpu")
+    features = (_features(low_h, low_w, channels=5, seed=1)[0] * 2).to(device)
+    xy = pixel_xy(grid, device)
     g = torch.Generator().manual_seed(0)
     centres = initial_centres(xy, features[None], grid).repeat(3, 1, 1)
-    centres = centres + 0.3 * torch.randn(centres.shape, generator=g)
-    sx = torch.tensor([m.sigma_xy for m in PAPER_ENSEMBLE])
-    st = torch.tensor([m.sigma_feature for m in PAPER_ENSEMBLE])
+    centres = centres + 0.3 * torch.randn(centres.shape, generator=g).to(device)
+    sx = torch.tensor([m.sigma_xy for m in PAPER_ENSEMBLE], device=device)
+    st = torch.tensor([m.sigma_feature for m in PAPER_ENSEMBLE], device=device)
     source = FullResolutionFeatures(features, grid, height, width)
-    labels = assign_pixels(source, centres, sx, st)  # [3, N]
+    with cuda_precision(torch.device(device)):  # the engine's precision settings
+        labels = assign_pixels(source, centres, sx, st)  # [3, N]
     full = torch.cat([torch.cat((b_xy, b_f), 1) for _, b_xy, b_f in source.bands(rows=height)])
     # The paper's membership, with explicit distances: softmax is monotone, so argmax it.
     scale = feature_scale(centres, sx, st)  # [3, 1, D]
@@ -240,6 +240,25 @@ def test_tiled_assignment_equals_the_full_argmax(upsampled):
     chosen = logits.gather(2, labels[..., None].long())[..., 0]
     torch.testing.assert_close(chosen, logits.amax(-1), rtol=0, atol=1e-4)  # only exact ties differ
     assert (labels == logits.argmax(-1)).float().mean() > 0.999
+
+
+@pytest.mark.parametrize("upsampled", [False, True])
+def test_tiled_assignment_equals_the_full_argmax(upsampled):
+    _check_tiled_assignment(70, 101, upsampled, "cpu")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+@pytest.mark.parametrize("upsampled", [False, True])
+def test_tiled_assignment_equals_the_full_argmax_on_cuda(upsampled):
+    """On CUDA the engine allows TF32 for convolutions only: the assignment's matmuls keep the
+    fp32 accuracy its certificate margin was sized for."""
+    torch.backends.cuda.matmul.allow_tf32 = True  # a caller's global setting must not leak in
+    try:
+        with cuda_precision(torch.device("cuda")):
+            assert not torch.backends.cuda.matmul.allow_tf32 and torch.backends.cudnn.allow_tf32
+        _check_tiled_assignment(230, 345, upsampled, "cuda")
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = False
 
 
 def test_segment_means_at_full_and_processing_resolution():

@@ -63,8 +63,11 @@ def test_recovers_known_regions_with_ensemble_and_single(encoder):
 def test_same_seed_same_output_and_batch_equals_sequential(encoder):
     config = PropagationConfig(engine=EngineConfig(max_steps=20))
     truth_a, truth_b = regions(40, 60), regions(40, 60)[:, ::-1].copy()
-    images = [synthetic(truth_a, 1), synthetic(truth_b, 2), synthetic(regions(30, 40), 3)]
-    points = [sampled(truth_a, 30, 1), sampled(truth_b, 30, 2), sampled(regions(30, 40), 20, 3)]
+    # Same-size images with different point counts share a batch; one has its own size.
+    images = [synthetic(truth_a, 1), synthetic(truth_b, 2), synthetic(regions(30, 40), 3),
+              synthetic(truth_a, 4)]  # fmt: skip
+    points = [sampled(truth_a, 30, 1), sampled(truth_b, 30, 2), sampled(regions(30, 40), 20, 3),
+              sampled(truth_a, 11, 4)]  # fmt: skip
     together = plas.propagate(images, points, config, encoder=encoder, batch_size=4)
     alone = [
         plas.propagate(i, p, config, encoder=encoder) for i, p in zip(images, points, strict=True)
@@ -75,6 +78,21 @@ def test_same_seed_same_output_and_batch_equals_sequential(encoder):
         np.testing.assert_array_equal(a.segments, b.segments)
         np.testing.assert_array_equal(a.agreement, b.agreement)
         np.testing.assert_array_equal(a.segments, c.segments)
+
+
+def test_images_of_one_batch_draw_their_own_pixels(encoder):
+    """Two identical images with the same points give identical superpixels; a different image
+    of the same size draws another pixel sequence (its seed comes from its pixels)."""
+    from plas.seeds import derive_seed
+
+    truth = regions(40, 60)
+    image, other = synthetic(truth, 1), synthetic(truth, 2)
+    assert derive_seed(0, image) == derive_seed(0, image.copy())
+    assert derive_seed(0, image) != derive_seed(0, other)
+    assert derive_seed(0, image) != derive_seed(1, image)
+    config = PropagationConfig(ensemble=False, engine=QUICK)
+    twins = plas.propagate([image, image.copy()], [sampled(truth, 30)] * 2, config, encoder=encoder)
+    np.testing.assert_array_equal(twins[0].segments, twins[1].segments)
 
 
 def test_seed_changes_the_superpixels(encoder):

@@ -2,7 +2,8 @@
 
 Images of equal size are batched (encoder, losses and assignment carry a batch dimension);
 different sizes form separate batches. Each image's random draws come from its own generator
-seeded with ``config.engine.seed``, so a result is the same alone or in any batch.
+seeded from ``config.engine.seed`` and the image's pixels, so a result is the same alone or in any
+batch, and two images of one batch never share a pixel sequence.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from plas.engine.propagate import segment_classes
 from plas.engine.result import UNLABELLED, PropagationResult
 from plas.engine.superpixels import PointFeatures, optimise_centres
 from plas.labels.points import Points
+from plas.seeds import derive_seed
 
 MAX_CLASS = UNLABELLED - 1
 
@@ -72,7 +74,7 @@ def propagate(
     for index, image in enumerate(image_list):
         by_size[image.shape[:2]].append(index)
     results: list[PropagationResult | None] = [None] * len(image_list)
-    with _fast_math(device):
+    with cuda_precision(device):
         for indices in by_size.values():
             for start in range(0, len(indices), batch_size):
                 batch = indices[start : start + batch_size]
@@ -121,13 +123,16 @@ def _validate(index: int, image: object, points: object) -> None:
 
 
 @contextlib.contextmanager
-def _fast_math(device: torch.device):
-    """TF32 matmuls and convolutions on CUDA (restored afterwards); nothing changes on CPU."""
+def cuda_precision(device: torch.device):
+    """On CUDA, TF32 for the encoder's cuDNN convolutions only; matmuls stay fp32 (restored
+    afterwards). The losses' expanded-form distances, the tiled assignment and the cdist of
+    unlabelled segments have margins sized for fp32: TF32 there changes the argmax of 1-2 % of
+    pixels. Nothing changes on CPU."""
     if device.type != "cuda":
         yield
         return
     previous = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
-    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = False, True
     try:
         yield
     finally:
@@ -182,7 +187,7 @@ def _propagate_batch(
         point_index.append(torch.from_numpy(flat).to(device))
         point_classes.append(torch.from_numpy(image_points.classes.astype(np.int64)).to(device))
     point_features = PointFeatures.gather(xy, features, point_index, point_classes)
-    seeds = [engine.seed] * len(images)
+    seeds = [derive_seed(engine.seed, image) for image in images]
     centres = optimise_centres(xy, features, point_features, grid, members, engine, seeds)
     lap("superpixels")
 
