@@ -78,7 +78,7 @@ def engine_alone(catalog_path: Path, batch_size: int) -> float:
     for image_id in images["image_id"]:
         rows = points[points.image_id == image_id]
         point_sets.append(Points(*(rows[c].to_numpy(np.int32) for c in ("row", "column", "class_index"))))
-    from flows.runtime import torch_threads_per_worker
+    from plas_flows.runtime import torch_threads_per_worker
 
     torch.set_num_threads(torch_threads_per_worker(1))  # the same threads as one Dask worker gets
     encoder = build_encoder(config.engine, "cpu")
@@ -92,9 +92,9 @@ def through_flow(catalog_path: Path, warm_catalog: Path, workers: int) -> tuple[
     """(wall seconds per image, engine seconds per image measured on the workers)."""
     from distributed import Client, LocalCluster
 
-    from flows import runtime
-    from flows.params import PropagateParams
-    from flows.propagate import propagate_survey
+    from plas_flows import runtime
+    from plas_flows.params import PropagateParams
+    from plas_flows.propagate import propagate_survey
 
     threads = runtime.torch_threads_per_worker(workers)
     with LocalCluster(

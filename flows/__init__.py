@@ -1,7 +1,11 @@
 """Prefect flows that run the plas library over survey archives on Dask workers.
 
-`flows/` is the only place that knows about Prefect and Dask: each task calls one `plas/`
-function, and :mod:`flows.runtime` alone decides where things run (embedded Prefect or a server,
+The repository's `flows/` folder installs as the package ``plas_flows`` (a top-level ``flows``
+would clash with any other project's). Its modules import each other by that name, so Prefect
+can also load a flow by file path (``flows/reprocess.py:reprocess_archive``).
+
+It is the only place that knows about Prefect and Dask: each task calls one `plas/`
+function, and :mod:`plas_flows.runtime` alone decides where things run (embedded Prefect or a server,
 a LocalCluster, a scheduler address or dask-cuda) and where cached results live.
 """
 

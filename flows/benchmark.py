@@ -13,7 +13,7 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import NO_CACHE
 from pydantic import Field
 
-from flows.params import SurveyParams
+from plas_flows.params import SurveyParams
 from plas.catalog import load_catalog
 from plas.report import DEFAULT_METHODS, DEFAULT_POINTS
 

@@ -27,8 +27,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from flows.params import ReprocessParams
-    from flows.reprocess import reprocess_archive
+    from plas_flows.params import ReprocessParams
+    from plas_flows.reprocess import reprocess_archive
 
     params = ReprocessParams(
         catalog=str(args.catalog.resolve()),

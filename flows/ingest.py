@@ -13,8 +13,8 @@ from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 from prefect.tasks import exponential_backoff
 
-from flows.params import SurveyParams
-from flows.retry import is_transient
+from plas_flows.params import SurveyParams
+from plas_flows.retry import is_transient
 from plas.catalog import load_catalog
 
 

@@ -15,9 +15,9 @@ from prefect.cache_policies import CacheKeyFnPolicy
 from prefect.tasks import exponential_backoff
 from pydantic import Field
 
-from flows import runtime
-from flows.params import SurveyParams
-from flows.retry import is_transient
+from plas_flows import runtime
+from plas_flows.params import SurveyParams
+from plas_flows.retry import is_transient
 from plas.cache_keys import cache_key
 from plas.catalog import load_catalog
 

@@ -28,10 +28,10 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
 from pydantic import BaseModel
 
-from flows import runtime
-from flows.params import PropagateParams
-from flows.retry import is_transient
-from flows.worker import (
+from plas_flows import runtime
+from plas_flows.params import PropagateParams
+from plas_flows.retry import is_transient
+from plas_flows.worker import (
     EncoderPlugin,
     ImageJob,
     ImageOutcome,
@@ -85,7 +85,7 @@ def propagate_shard_task(shard: Shard, index: int, resources: dict[str, float] |
     """Run one shard on the Dask cluster and wait for its small list of outcomes."""
     client = runtime.active_client()
     if client is None:
-        raise RuntimeError("propagate_shard_task needs flows.runtime.dask_client() to be open")
+        raise RuntimeError("propagate_shard_task needs plas_flows.runtime.dask_client() to be open")
     # Dask reschedules the shard itself if its worker dies; the retry here covers the rest.
     future = client.submit(propagate_shard, shard, resources=resources, pure=False, retries=1)
     return future.result()

@@ -70,7 +70,7 @@ def _metrics_lines(evaluation: dict[str, Any] | None) -> list[str]:
 
 
 def _overlay_lines(catalog: Catalog, survey: str) -> list[str]:
-    from flows.propagate import mask_store_root
+    from plas_flows.propagate import mask_store_root
     from plas.images import read_image, write_png
     from plas.labels.labelset import LabelSet
     from plas.labels.points import Points

@@ -11,12 +11,12 @@ from typing import Any
 
 from prefect import flow, get_run_logger
 
-from flows import runtime
-from flows.evaluate import score_propagation_task
-from flows.ingest import ingest_task
-from flows.params import PropagateParams, ReprocessParams, TrainParams
-from flows.propagate import PropagationSummary, propagate_survey
-from flows.report import publish_run_report
+from plas_flows import runtime
+from plas_flows.evaluate import score_propagation_task
+from plas_flows.ingest import ingest_task
+from plas_flows.params import PropagateParams, ReprocessParams, TrainParams
+from plas_flows.propagate import PropagationSummary, propagate_survey
+from plas_flows.report import publish_run_report
 from plas.catalog import load_catalog
 
 
@@ -39,7 +39,7 @@ def reprocess_archive(params: ReprocessParams) -> dict[str, Any]:
             stage_one[survey_id] = score_propagation_task(params.catalog, survey_id)
     evaluation: dict[str, Any] | None = None
     if params.train:
-        from flows.train import train_and_evaluate
+        from plas_flows.train import train_and_evaluate
 
         evaluation = train_and_evaluate(TrainParams(catalog=params.catalog))
     publish_run_report(catalog, propagated, stage_one, evaluation)

@@ -16,10 +16,10 @@ from prefect import flow, get_run_logger, task
 from prefect.cache_policies import CacheKeyFnPolicy
 from prefect.tasks import exponential_backoff
 
-from flows import runtime
-from flows.evaluate import evaluate_task
-from flows.params import TrainParams
-from flows.retry import is_transient
+from plas_flows import runtime
+from plas_flows.evaluate import evaluate_task
+from plas_flows.params import TrainParams
+from plas_flows.retry import is_transient
 from plas.cache_keys import cache_key
 from plas.catalog import load_catalog
 

@@ -19,25 +19,25 @@ except PackageNotFoundError:  # running from a source tree that was never instal
     __version__ = "0.0.0+unknown"
 
 # Packages whose source decides what a run produces: the library and its Prefect flows.
-SOURCE_PACKAGES = ("plas", "flows")
+SOURCE_PACKAGES = ("plas", "plas_flows")
 
 
-def package_dirs() -> list[Path]:
-    """The folders the source packages are imported from (found without importing them)."""
-    dirs = []
+def package_dirs() -> dict[str, Path]:
+    """Package name -> the folder it is imported from (found without importing it)."""
+    dirs = {}
     for name in SOURCE_PACKAGES:
         spec = find_spec(name)
         if spec is not None and spec.submodule_search_locations:
-            dirs.extend(Path(location) for location in spec.submodule_search_locations)
+            dirs[name] = Path(next(iter(spec.submodule_search_locations)))
     return dirs
 
 
-def source_digest(dirs: list[Path]) -> str:
-    """SHA-256 over the relative path and bytes of every ``.py`` file under ``dirs``."""
+def source_digest(dirs: dict[str, Path]) -> str:
+    """SHA-256 over the package-relative path and bytes of every ``.py`` file of each package."""
     digest = hashlib.sha256()
-    for root in dirs:
+    for name, root in sorted(dirs.items()):
         for path in sorted(root.rglob("*.py")):
-            digest.update(f"{root.name}/{path.relative_to(root).as_posix()}\n".encode())
+            digest.update(f"{name}/{path.relative_to(root).as_posix()}\n".encode())
             digest.update(path.read_bytes())
     return digest.hexdigest()
 

@@ -21,18 +21,20 @@ REPO = Path(__file__).resolve().parents[1]
 
 def test_code_version_is_the_release_plus_a_digest_of_the_installed_source():
     assert code_version().startswith(f"{__version__}+src.")
-    assert {d.name for d in package_dirs()} == {"plas", "flows"}
+    dirs = package_dirs()
+    assert set(dirs) == {"plas", "plas_flows"}
+    assert dirs["plas"] == REPO / "plas" and dirs["plas_flows"] == REPO / "flows"
     assert code_version().endswith(source_digest(package_dirs())[:12])
 
 
 def test_source_digest_changes_with_any_byte_of_any_module(tmp_path):
     package = tmp_path / "plas"
     shutil.copytree(REPO / "plas", package, ignore=shutil.ignore_patterns("__pycache__"))
-    before = source_digest([package])
+    before = source_digest({"plas": package})
     (package / "engine" / "assign.py").write_text(
         (package / "engine" / "assign.py").read_text() + "# edited\n"
     )
-    assert source_digest([package]) != before
+    assert source_digest({"plas": package}) != before
 
 
 def test_stable_hash_separates_parts_and_types():
@@ -47,10 +49,12 @@ def test_stable_hash_separates_parts_and_types():
 PROPAGATE_RUNS = """
 import json, sys
 import plas
-from flows.params import PropagateParams
-from flows.propagate import propagate_survey
+from plas_flows.params import PropagateParams
+from plas_flows.propagate import propagate_survey
 from plas.version import code_version
+import plas_flows
 assert plas.__file__.startswith(sys.argv[3]), plas.__file__
+assert plas_flows.__file__.startswith(sys.argv[3]), plas_flows.__file__
 for _ in range(int(sys.argv[4])):
     summary = propagate_survey(PropagateParams(catalog=sys.argv[1], survey=sys.argv[2]))
     print(json.dumps({**summary.model_dump(), "code_version": code_version()}))
@@ -62,10 +66,8 @@ def test_edited_engine_code_recomputes_and_unchanged_code_is_all_cache_hits(
     tmp_path, suim_dir, prefect_api
 ):
     code = tmp_path / "code"
-    for package in ("plas", "flows"):
-        shutil.copytree(
-            REPO / package, code / package, ignore=shutil.ignore_patterns("__pycache__")
-        )
+    for folder, package in (("plas", "plas"), ("flows", "plas_flows")):
+        shutil.copytree(REPO / folder, code / package, ignore=shutil.ignore_patterns("__pycache__"))
     catalog = write_catalog(tmp_path / "survey", suim_dir, n_images=2, n_workers=1)
     ingest(catalog)
     env = {**os.environ, "PREFECT_API_URL": prefect_api, "PYTHONPATH": str(code)}

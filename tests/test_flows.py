@@ -18,9 +18,9 @@ from pathlib import Path
 import pytest
 from distributed import Client, LocalCluster
 
-from flows import runtime
-from flows.params import PropagateParams
-from flows.propagate import propagate_survey
+from plas_flows import runtime
+from plas_flows.params import PropagateParams
+from plas_flows.propagate import propagate_survey
 from plas.catalog import load_catalog
 from plas.store import parquet
 from plas.store.masks import MaskStore
@@ -124,8 +124,8 @@ def wait_until_idle(client: Client, timeout_s: float = 120) -> None:
 
 INTERRUPTED_RUN = """
 import sys
-from flows.params import PropagateParams
-from flows.propagate import propagate_survey
+from plas_flows.params import PropagateParams
+from plas_flows.propagate import propagate_survey
 propagate_survey(PropagateParams(catalog=sys.argv[1], survey=sys.argv[2], batch_size=1))
 """
 
@@ -198,13 +198,13 @@ def test_plas_run_is_registered_through_the_entry_point():
     from plas.cli import build_parser
 
     args = build_parser().parse_args(["run", "catalog.yaml", "--survey", "demo", "--no-train"])
-    assert args.surveys == ["demo"] and args.no_train and args.handler.__module__ == "flows.cli"
+    assert args.surveys == ["demo"] and args.no_train and args.handler.__module__ == "plas_flows.cli"
 
 
 def test_transient_faults_are_retried_and_bad_input_is_not():
     from distributed import KilledWorker
 
-    from flows.retry import is_transient_error
+    from plas_flows.retry import is_transient_error
 
     assert is_transient_error(OSError("disk hiccup"))
     assert is_transient_error(KilledWorker("propagate_shard-1", "tcp://w", None))
@@ -212,7 +212,7 @@ def test_transient_faults_are_retried_and_bad_input_is_not():
 
 
 def test_benchmark_flow_writes_outputs(tmp_path, suim_dir, prefect_api):
-    from flows.benchmark import BenchmarkParams, benchmark_methods
+    from plas_flows.benchmark import BenchmarkParams, benchmark_methods
 
     catalog = write_catalog(tmp_path, suim_dir, n_images=2)
     outcome = benchmark_methods(BenchmarkParams(catalog=str(catalog), survey=SURVEY, methods=["nearest"], points=[10, 25]))
