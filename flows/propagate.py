@@ -15,7 +15,6 @@ from collections import Counter
 from typing import Any
 
 import numpy as np
-import pandas as pd
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import (
     create_progress_artifact,
@@ -28,22 +27,20 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
 from pydantic import BaseModel
 
+from plas.catalog import Catalog, load_catalog
+from plas.stage_one import (
+    ImageJob,
+    ImageOutcome,
+    mask_attributes,
+    quarantine_outcomes,
+    survey_jobs,
+)
+from plas.store import parquet
+from plas.store.masks import MaskStore
 from plas_flows import runtime
 from plas_flows.params import PropagateParams
 from plas_flows.retry import is_transient
-from plas_flows.worker import (
-    EncoderPlugin,
-    ImageJob,
-    ImageOutcome,
-    Shard,
-    image_key,
-    plugin_name,
-    propagate_shard,
-)
-from plas.catalog import Catalog, load_catalog
-from plas.quarantine import Rejection
-from plas.store import parquet
-from plas.store.masks import MaskStore, labelset_attrs
+from plas_flows.worker import EncoderPlugin, Shard, plugin_name, propagate_shard
 
 # Prefect threads that wait on Dask futures; more than any cluster here has task slots, so Dask,
 # not the thread pool, decides what runs when.
@@ -91,47 +88,17 @@ def propagate_shard_task(shard: Shard, index: int, resources: dict[str, float] |
     return future.result()
 
 
-def image_jobs(catalog: Catalog, survey: str) -> list[ImageJob]:
-    """One job per catalogued image, with its points and the key its mask will carry."""
-    root = catalog.storage.root
-    images = parquet.read_images(root, survey).sort_values("name")
-    points = parquet.read_points(root, survey)
-    config = catalog.propagation_for(survey, parquet.read_labelset(root, survey))
-    by_image = {image_id: rows for image_id, rows in points.groupby("image_id", sort=False)}
-    empty = pd.DataFrame({"row": [], "column": [], "class_index": []})
-    jobs = []
-    for image in images.itertuples(index=False):
-        rows = by_image.get(image.image_id, empty)
-        columns = tuple(rows[c].to_numpy(np.int32) for c in ("row", "column", "class_index"))
-        jobs.append(
-            ImageJob(
-                image_id=image.image_id,
-                name=image.name,
-                uri=image.uri,
-                rows=columns[0],
-                cols=columns[1],
-                classes=columns[2],
-                key=image_key(image.image_id, columns, config),
-            )
-        )
-    return jobs
-
-
 def make_shards(
     catalog: Catalog, survey: str, jobs: list[ImageJob], batch_size: int, overwrite: bool = False
 ) -> list[Shard]:
     root = catalog.storage.root
     labelset = parquet.read_labelset(root, survey)
     config = catalog.propagation_for(survey, labelset)
-    attrs = {
-        "method": "plas-ensemble" if config.ensemble else "plas-single",
-        "parameters": config.model_dump(mode="json"),
-        "labelset": labelset_attrs(labelset),
-    }
+    attrs = mask_attributes(config, labelset)
     return [
         Shard(
             survey=survey,
-            store_root=mask_store_root(catalog),
+            store_root=root,
             config=config,
             jobs=tuple(jobs[start : start + batch_size]),
             mask_attrs=attrs,
@@ -142,27 +109,13 @@ def make_shards(
     ]
 
 
-def mask_store_root(catalog: Catalog) -> str:
-    return catalog.storage.root
-
-
-def _quarantine(catalog: Catalog, survey: str, outcomes: list[ImageOutcome]) -> None:
-    rejections = [
-        Rejection(source=o.uri, item=o.name, row=None, reason=o.reason)
-        for o in outcomes
-        if o.status == "quarantined"
-    ]
-    if rejections:
-        parquet.append_quarantine(catalog.storage.root, survey, rejections)
-
-
 @flow(name="propagate-survey", task_runner=ThreadPoolTaskRunner(max_workers=SHARDS_IN_FLIGHT), log_prints=True)
 def propagate_survey(params: PropagateParams) -> PropagationSummary:
     """Propagate every image of one survey into the Zarr mask store."""
     logger = get_run_logger()
     started = time.perf_counter()
     catalog = load_catalog(params.catalog)
-    jobs = image_jobs(catalog, params.survey)
+    jobs = survey_jobs(catalog, params.survey)
     batch_size = params.batch_size or catalog.compute.batch_size
     shards = make_shards(catalog, params.survey, jobs, batch_size, overwrite=params.refresh_cache)
     shard_task = propagate_shard_task.with_options(
@@ -189,8 +142,8 @@ def propagate_survey(params: PropagateParams) -> PropagationSummary:
             else:
                 outcomes.extend(result)
             update_progress_artifact(progress, 100.0 * done / len(shards))
-    _quarantine(catalog, params.survey, outcomes)
-    MaskStore(mask_store_root(catalog)).consolidate()
+    quarantine_outcomes(catalog.storage.root, params.survey, outcomes)
+    MaskStore(catalog.storage.root).consolidate()
     summary = _summarise(params.survey, jobs, shards, outcomes, cache_hits, images_from_cache, started)
     _publish_table(summary)
     logger.info("propagation of %s: %s", params.survey, summary.model_dump())
@@ -220,7 +173,7 @@ def _summarise(survey, jobs, shards, outcomes, cache_hits, images_from_cache, st
     return PropagationSummary(
         survey=survey,
         images=len(jobs),
-        points=int(sum(len(j.rows) for j in jobs)),
+        points=int(sum(len(j.points) for j in jobs)),
         shards=len(shards),
         shard_cache_hits=cache_hits,
         images_from_cache=images_from_cache,

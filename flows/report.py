@@ -70,7 +70,6 @@ def _metrics_lines(evaluation: dict[str, Any] | None) -> list[str]:
 
 
 def _overlay_lines(catalog: Catalog, survey: str) -> list[str]:
-    from plas_flows.propagate import mask_store_root
     from plas.images import read_image, write_png
     from plas.labels.labelset import LabelSet
     from plas.labels.points import Points
@@ -79,7 +78,7 @@ def _overlay_lines(catalog: Catalog, survey: str) -> list[str]:
     from plas.store.masks import MaskStore
 
     root = catalog.storage.root
-    store = MaskStore(mask_store_root(catalog))
+    store = MaskStore(catalog.storage.root)
     images = parquet.read_images(root, survey).sort_values("name")
     points = parquet.read_points(root, survey)
     labelset: LabelSet = parquet.read_labelset(root, survey)

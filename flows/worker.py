@@ -1,4 +1,4 @@
-"""What runs on a Dask worker: read a shard's images by URI, propagate, write masks to Zarr.
+"""What runs on a Dask worker: one shard of image jobs through :mod:`plas.stage_one`.
 
 The flow only ships small records (URIs, points, keys) and gets small records back; image
 pixels and masks never pass through the flow process. Each worker builds the encoder once
@@ -8,30 +8,14 @@ pixels and masks never pass through the flow process. Each worker builds the enc
 from __future__ import annotations
 
 import os
-import time
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
-import numpy as np
 from distributed import WorkerPlugin, get_worker
 
 from plas.cache_keys import cache_key
 from plas.config import EngineConfig, PropagationConfig
-
-ImageStatus = Literal["computed", "already_stored", "quarantined", "no_points"]
-
-
-@dataclass(frozen=True)
-class ImageJob:
-    """One image to propagate: where to read it, its points, and the key of its expected mask."""
-
-    image_id: str
-    name: str
-    uri: str
-    rows: np.ndarray  # [P] int32
-    cols: np.ndarray  # [P] int32
-    classes: np.ndarray  # [P] int32
-    key: str
+from plas.stage_one import ImageJob, ImageOutcome, SurveyStore, propagate_jobs
 
 
 @dataclass(frozen=True)
@@ -51,21 +35,6 @@ class Shard:
         """Determined by the survey, the store and each image's key (content, points, config,
         code version); never by the run."""
         return cache_key("propagate", self.survey, self.store_root, [job.key for job in self.jobs])
-
-
-@dataclass(frozen=True)
-class ImageOutcome:
-    image_id: str
-    name: str
-    status: ImageStatus
-    seconds: float = 0.0
-    reason: str = ""
-    uri: str = ""
-
-
-def image_key(image_id: str, points: tuple[np.ndarray, np.ndarray, np.ndarray], config: PropagationConfig) -> str:
-    """The cache key of one mask: image content hash, its points, the configuration, the code."""
-    return cache_key("mask", image_id, config, *(np.asarray(c, dtype=np.int32) for c in points))
 
 
 def plugin_name(engine: EngineConfig) -> str:
@@ -118,86 +87,15 @@ def _plugin(shard: Shard) -> EncoderPlugin:
     return plugin
 
 
-def _propagate_with_smaller_batches(images, points, config, device, encoder, batch_size):
-    """Run the engine; on CUDA out-of-memory retry with half the batch until one image fits."""
-    import torch
-
-    from plas import propagate
-
-    while True:
-        try:
-            return propagate(images, points, config, device=device, encoder=encoder, batch_size=batch_size)
-        except torch.cuda.OutOfMemoryError:
-            if batch_size == 1:
-                raise
-            torch.cuda.empty_cache()
-            batch_size = max(1, batch_size // 2)
 
 
 def propagate_shard(shard: Shard) -> list[ImageOutcome]:
-    """Propagate the shard's images that are not already stored under their key.
-
-    Images in the store with the same key are left untouched (resume after an interruption);
-    unreadable images are reported as quarantined, not raised, so the rest carries on.
-    """
-    from plas.images import ImageError, read_image
-    from plas.labels.sources import read_bytes
-    from plas.store.masks import MaskStore
-
-    store = MaskStore(shard.store_root)
-    outcomes: list[ImageOutcome] = []
-    pending: list[tuple[ImageJob, np.ndarray]] = []
-    for job in shard.jobs:
-        if not shard.overwrite and stored_key(store, shard.survey, job.image_id) == job.key:
-            outcomes.append(ImageOutcome(job.image_id, job.name, "already_stored"))
-            continue
-        if len(job.rows) == 0:
-            outcomes.append(ImageOutcome(job.image_id, job.name, "no_points"))
-            continue
-        try:
-            image = read_image(read_bytes(job.uri), name=job.uri)
-        except (ImageError, FileNotFoundError) as error:
-            outcomes.append(ImageOutcome(job.image_id, job.name, "quarantined", reason=str(error), uri=job.uri))
-            continue
-        pending.append((job, image))
-    if not pending:
-        return outcomes
+    """Propagate the shard's images that are not already stored under their key (resume after
+    an interruption); unreadable or refused images come back quarantined, not raised."""
     plugin = _plugin(shard)
     plugin.claim_threads()
-    try:
-        outcomes += _propagate_and_store(store, shard, pending, plugin)
-    except ValueError:  # the engine rejected some input: find which, quarantine it, keep the rest
-        for job, image in pending:
-            try:
-                outcomes += _propagate_and_store(store, shard, [(job, image)], plugin)
-            except ValueError as error:
-                outcomes.append(ImageOutcome(job.image_id, job.name, "quarantined", reason=str(error), uri=job.uri))
-    return outcomes
-
-
-def _propagate_and_store(store: Any, shard: Shard, pending: list[tuple[ImageJob, np.ndarray]], plugin: EncoderPlugin) -> list[ImageOutcome]:
-    from plas.labels.points import Points
-
-    started = time.perf_counter()
-    results = _propagate_with_smaller_batches(
-        [image for _, image in pending],
-        [Points(rows=job.rows, cols=job.cols, classes=job.classes) for job, _ in pending],
-        shard.config,
-        plugin.device,
-        plugin.encoder,
-        batch_size=len(pending),
-    )
-    seconds = (time.perf_counter() - started) / len(pending)
-    outcomes = []
-    for (job, _), result in zip(pending, results, strict=True):
-        attrs = {**shard.mask_attrs, "cache_key": job.key, "points": int(len(job.rows))}
-        store.write(shard.survey, job.image_id, result.mask, result.agreement, attrs)
-        outcomes.append(ImageOutcome(job.image_id, job.name, "computed", seconds=seconds))
-    return outcomes
-
-
-def stored_key(store: Any, survey: str, image_id: str) -> str | None:
-    """The cache key a stored mask was written under, or None if the image has no mask."""
-    if not store.has(survey, image_id):
-        return None
-    return store.attrs(survey, image_id).get("cache_key")
+    sink = SurveyStore(shard.store_root, shard.survey, shard.mask_attrs, shard.overwrite)
+    return propagate_jobs(
+        shard.jobs, shard.config, sink, encoder=plugin.encoder, device=plugin.device,
+        batch_size=max(1, len(shard.jobs)),
+    )  # fmt: skip

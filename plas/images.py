@@ -8,6 +8,7 @@ and a truncated file or a decompression bomb must be refused with a reason, neve
 from __future__ import annotations
 
 import io
+import os
 import re
 import warnings
 from pathlib import Path
@@ -127,3 +128,11 @@ def write_png(path: str | Path, array: np.ndarray) -> None:
         Path(target).parent.mkdir(parents=True, exist_ok=True)
     with fsspec.open(target, "wb") as handle:
         handle.write(buffer.getvalue())
+
+
+def write_png_atomic(path: Path, array: np.ndarray) -> None:
+    """Write a PNG under a temporary name and rename it, so a crash never leaves a half mask
+    that a later run would skip as done."""
+    partial = path.with_name(f".{path.stem}.partial.png")
+    write_png(partial, array)
+    os.replace(partial, path)

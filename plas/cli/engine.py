@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import os
 import sys
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 
 from plas.labels import IGNORE
 from plas.quarantine import Rejection
+from plas.report.overlay import COLOUR_SUFFIX, OVERLAY_SUFFIX, write_colour_outputs
 
 if TYPE_CHECKING:
     import torch
@@ -30,8 +30,6 @@ if TYPE_CHECKING:
 
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp"})
 LABELSET_FORMAT_BY_SUFFIX = {".csv": "coralnet", ".txt": "index_names"}
-COLOUR_SUFFIX = "_colour.png"
-OVERLAY_SUFFIX = "_overlay.png"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -163,39 +161,11 @@ def derive_image_seed(seed: int, name: str) -> int:
     return int.from_bytes(digest[:4], "little")
 
 
-def write_png_atomic(path: Path, array: np.ndarray) -> None:
-    """Write a PNG under a temporary name and rename it, so a crash never leaves a half mask
-    that a later run would skip as done."""
-    from plas.images import write_png
-
-    partial = path.with_name(f".{path.stem}.partial.png")
-    write_png(partial, array)
-    os.replace(partial, path)
-
-
 def report(problem: Rejection | str) -> None:
     """One problem line on stderr (through tqdm so an active progress bar stays intact)."""
     from tqdm import tqdm
 
     tqdm.write(f"error: {problem}", file=sys.stderr)
-
-
-def write_colour_outputs(
-    folder: Path,
-    stem: str,
-    mask: np.ndarray,
-    palette: np.ndarray,
-    image: np.ndarray | None = None,
-    points: Points | None = None,
-) -> None:
-    """``<stem>_colour.png`` and, given the image, ``<stem>_overlay.png`` in ``folder``."""
-    from plas.report.overlay import colour_mask, overlay_panels
-
-    folder.mkdir(parents=True, exist_ok=True)
-    write_png_atomic(folder / f"{stem}{COLOUR_SUFFIX}", colour_mask(mask, palette))
-    if image is not None:
-        panels = overlay_panels(image, mask, palette, points=points)
-        write_png_atomic(folder / f"{stem}{OVERLAY_SUFFIX}", panels)
 
 
 def _fail(message: str) -> int:
@@ -341,73 +311,26 @@ def _propagate_in_batches(
     palette: np.ndarray,
     problems: list[Rejection],
 ) -> int:
-    """Read, propagate and write ``todo`` in batches of ``--batch``; returns masks written."""
+    """Propagate ``todo`` in batches of ``--batch`` with a progress bar; returns masks written."""
     from tqdm import tqdm
 
-    from plas.images import ImageError, read_image
+    from plas.stage_one import ImageJob, PngFolder, propagate_jobs
 
-    written = 0
-    with tqdm(total=len(todo), unit="image", desc="propagate") as progress:
-        for start in range(0, len(todo), args.batch):
-            batch: list[tuple[str, np.ndarray, Points]] = []
-            for name in todo[start : start + args.batch]:
-                path = matched[name]
-                try:
-                    image = read_image(path)
-                except ImageError as error:
-                    problems.append(Rejection(str(path), name, None, error.reason))
-                    report(problems[-1])
-                    progress.update(1)
-                    continue
-                points = by_image[name]
-                batch.append((name, image, points))
-            for name, image, points, mask in _propagate_batch(
-                batch, config, device, encoder, args.batch, problems, matched
-            ):
-                stem = matched[name].stem
-                write_png_atomic(args.out / f"{stem}.png", mask)
-                if args.color_out is not None:
-                    write_colour_outputs(args.color_out, stem, mask, palette, image, points)
-                written += 1
-            progress.update(len(batch))
-    return written
+    jobs = [ImageJob(name, name, str(matched[name]), by_image[name]) for name in todo]
+    sink = PngFolder(args.out, args.overwrite, colour_out=args.color_out, palette=palette)
+    with tqdm(total=len(jobs), unit="image", desc="propagate") as progress:
 
+        def on_outcome(outcome) -> None:
+            if outcome.status == "quarantined":
+                problems.append(outcome.rejection())
+                report(problems[-1])
+            progress.update(1)
 
-def _propagate_batch(
-    batch: list[tuple[str, np.ndarray, Points]],
-    config: PropagationConfig,
-    device: str,
-    encoder: torch.nn.Module,
-    batch_size: int,
-    problems: list[Rejection],
-    matched: dict[str, Path],
-) -> list[tuple[str, np.ndarray, Points, np.ndarray]]:
-    """One engine call for the batch; if it fails, image by image, so one bad image does not
-    cost the others their masks."""
-    from plas import propagate
-
-    if not batch:
-        return []
-    try:
-        results = propagate(
-            [image for _, image, _ in batch],
-            [points for _, _, points in batch],
-            config,
-            device=device,
-            encoder=encoder,
-            batch_size=batch_size,
-        )
-        return [(n, i, p, r.mask) for (n, i, p), r in zip(batch, results, strict=True)]
-    except (ValueError, RuntimeError) as error:
-        if len(batch) == 1:
-            name = batch[0][0]
-            problems.append(Rejection(str(matched[name]), name, None, f"engine failed: {error}"))
-            report(problems[-1])
-            return []
-    done: list[tuple[str, np.ndarray, Points, np.ndarray]] = []
-    for item in batch:
-        done.extend(_propagate_batch([item], config, device, encoder, 1, problems, matched))
-    return done
+        outcomes = propagate_jobs(
+            jobs, config, sink, encoder=encoder, device=device, batch_size=args.batch,
+            on_outcome=on_outcome,
+        )  # fmt: skip
+    return sum(o.status == "computed" for o in outcomes)
 
 
 # --- sample-points -------------------------------------------------------------------------

@@ -6,17 +6,18 @@ deterministic default colours, so the same class index has the same colour in ev
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from plas.labels import IGNORE
 from plas.labels.labelset import default_colours
 
 if TYPE_CHECKING:
     from plas.labels.labelset import LabelSet
     from plas.labels.points import Points
 
-IGNORE = 255
 UNLABELLED_COLOUR = (0, 0, 0)
 POINT_OUTLINE_COLOUR = (255, 255, 255)
 PANEL_GAP_COLOUR = (255, 255, 255)
@@ -124,3 +125,25 @@ def _check_same_size(image: np.ndarray, mask: np.ndarray) -> None:
         raise ValueError(f"an RGB image is [H, W, 3], got shape {image.shape}")
     if image.shape[:2] != mask.shape:
         raise ValueError(f"image size {image.shape[:2]} differs from mask size {mask.shape}")
+
+
+COLOUR_SUFFIX = "_colour.png"
+OVERLAY_SUFFIX = "_overlay.png"
+
+
+def write_colour_outputs(
+    folder: Path,
+    stem: str,
+    mask: np.ndarray,
+    palette: np.ndarray,
+    image: np.ndarray | None = None,
+    points: Points | None = None,
+) -> None:
+    """``<stem>_colour.png`` and, given the image, ``<stem>_overlay.png`` in ``folder``."""
+    from plas.images import write_png_atomic
+
+    folder.mkdir(parents=True, exist_ok=True)
+    write_png_atomic(folder / f"{stem}{COLOUR_SUFFIX}", colour_mask(mask, palette))
+    if image is not None:
+        panels = overlay_panels(image, mask, palette, points=points)
+        write_png_atomic(folder / f"{stem}{OVERLAY_SUFFIX}", panels)

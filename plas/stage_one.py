@@ -1,0 +1,259 @@
+"""Stage One for a survey: jobs from the catalogue tables, skip what is stored, write masks.
+
+:func:`propagate_jobs` is the one loop that turns image jobs into stored masks, whoever runs it
+(a Dask worker through ``plas_flows``, or ``plas propagate`` on a folder): images already stored
+under their key are skipped, a batch that runs out of CUDA memory is halved, and an image the
+engine or the decoder refuses is quarantined with its reason while the rest carries on. Where the
+masks go is a :class:`MaskSink`: the survey's Zarr store (:class:`SurveyStore`) or a folder of
+PNGs (:class:`PngFolder`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+import numpy as np
+import pandas as pd
+
+from plas.cache_keys import cache_key
+from plas.catalog import Catalog
+from plas.config import PropagationConfig
+from plas.engine.result import PropagationResult
+from plas.labels.labelset import LabelSet
+from plas.labels.points import Points
+from plas.quarantine import Rejection
+
+# Columns of the points table, in the order of Points(rows, cols, classes).
+POINT_COLUMNS = ("row", "column", "class_index")
+ImageStatus = Literal["computed", "already_stored", "quarantined", "no_points"]
+
+
+@dataclass(frozen=True)
+class ImageJob:
+    """One image to propagate: where to read it, its points, and the key of its expected mask."""
+
+    image_id: str
+    name: str
+    uri: str
+    points: Points
+    key: str = ""
+
+
+@dataclass(frozen=True)
+class ImageOutcome:
+    image_id: str
+    name: str
+    status: ImageStatus
+    seconds: float = 0.0
+    reason: str = ""
+    uri: str = ""
+
+    def rejection(self) -> Rejection:
+        return Rejection(source=self.uri, item=self.name, row=None, reason=self.reason)
+
+
+class MaskSink(Protocol):
+    """Where masks go, and whether one is already there for a job."""
+
+    def is_stored(self, job: ImageJob) -> bool: ...
+
+    def write(self, job: ImageJob, image: np.ndarray, result: PropagationResult) -> None: ...
+
+
+def mask_key(image_id: str, points: Points, config: PropagationConfig) -> str:
+    """The cache key of one mask: image content hash, its points, the configuration, the code."""
+    columns = (points.rows, points.cols, points.classes)
+    return cache_key("mask", image_id, config, *(np.asarray(c, dtype=np.int32) for c in columns))
+
+
+def mask_attributes(config: PropagationConfig, labelset: LabelSet) -> dict[str, Any]:
+    """Provenance stored with every propagated mask (the store adds the code version)."""
+    from plas.store.masks import labelset_attrs
+
+    return {
+        "method": "plas-ensemble" if config.ensemble else "plas-single",
+        "parameters": config.model_dump(mode="json"),
+        "labelset": labelset_attrs(labelset),
+    }
+
+
+def survey_jobs(catalog: Catalog, survey: str) -> list[ImageJob]:
+    """One job per catalogued image (sorted by name), with its points and its mask key."""
+    from plas.store import parquet
+
+    root = catalog.storage.root
+    images = parquet.read_images(root, survey).sort_values("name")
+    points = parquet.read_points(root, survey)
+    config = catalog.propagation_for(survey, parquet.read_labelset(root, survey))
+    by_image = dict(tuple(points.groupby("image_id", sort=False)))
+    empty = pd.DataFrame({column: [] for column in POINT_COLUMNS})
+    jobs = []
+    for image in images.itertuples(index=False):
+        rows = by_image.get(image.image_id, empty)
+        image_points = Points(*(rows[c].to_numpy(np.int32) for c in POINT_COLUMNS))
+        key = mask_key(image.image_id, image_points, config)
+        jobs.append(ImageJob(image.image_id, image.name, image.uri, image_points, key))
+    return jobs
+
+
+@dataclass(frozen=True)
+class SurveyStore:
+    """The survey's masks in the Zarr store, each under the key it was computed for."""
+
+    root: str
+    survey: str
+    attrs: dict[str, Any] = field(default_factory=dict)
+    overwrite: bool = False  # recompute even where the store has the image under its key
+
+    def is_stored(self, job: ImageJob) -> bool:
+        return not self.overwrite and stored_key(self.root, self.survey, job.image_id) == job.key
+
+    def write(self, job: ImageJob, image: np.ndarray, result: PropagationResult) -> None:
+        from plas.store.masks import MaskStore
+
+        attrs = {**self.attrs, "cache_key": job.key, "points": len(job.points)}
+        MaskStore(self.root).write(self.survey, job.image_id, result.mask, result.agreement, attrs)
+
+
+def stored_key(root: str, survey: str, image_id: str) -> str | None:
+    """The cache key a stored mask was written under, or None if the image has no mask."""
+    from plas.store.masks import MaskStore
+
+    store = MaskStore(root)
+    if not store.has(survey, image_id):
+        return None
+    return store.attrs(survey, image_id).get("cache_key")
+
+
+@dataclass(frozen=True)
+class PngFolder:
+    """``OUT/<image stem>.png`` index masks, and optionally colour masks and overlays."""
+
+    out: Path
+    overwrite: bool = False
+    colour_out: Path | None = None
+    palette: np.ndarray | None = None
+
+    def mask_path(self, uri: str) -> Path:
+        return self.out / f"{Path(uri).stem}.png"
+
+    def is_stored(self, job: ImageJob) -> bool:
+        return not self.overwrite and self.mask_path(job.uri).exists()
+
+    def write(self, job: ImageJob, image: np.ndarray, result: PropagationResult) -> None:
+        from plas.images import write_png_atomic
+        from plas.report.overlay import write_colour_outputs
+
+        write_png_atomic(self.mask_path(job.uri), result.mask)
+        if self.colour_out is not None and self.palette is not None:
+            stem, mask = Path(job.uri).stem, result.mask
+            write_colour_outputs(self.colour_out, stem, mask, self.palette, image, job.points)
+
+
+def propagate_jobs(
+    jobs: Sequence[ImageJob],
+    config: PropagationConfig,
+    sink: MaskSink,
+    *,
+    encoder: Any,
+    device: str = "cpu",
+    batch_size: int = 4,
+    on_outcome: Callable[[ImageOutcome], None] | None = None,
+) -> list[ImageOutcome]:
+    """Propagate and write every job not already in ``sink``, ``batch_size`` images per engine
+    call; one outcome per job. Unreadable images and images the engine refuses are outcomes
+    (status "quarantined", with the reason), never exceptions."""
+    from plas.images import ImageError, read_image
+
+    outcomes: list[ImageOutcome] = []
+
+    def record(outcome: ImageOutcome) -> None:
+        outcomes.append(outcome)
+        if on_outcome is not None:
+            on_outcome(outcome)
+
+    pending = []
+    for job in jobs:
+        if sink.is_stored(job):
+            record(ImageOutcome(job.image_id, job.name, "already_stored"))
+        elif len(job.points) == 0:
+            record(ImageOutcome(job.image_id, job.name, "no_points"))
+        else:
+            pending.append(job)
+    for start in range(0, len(pending), batch_size):
+        loaded = []
+        for job in pending[start : start + batch_size]:
+            try:
+                loaded.append((job, read_image(job.uri, name=job.uri)))
+            except (ImageError, FileNotFoundError) as error:
+                record(_quarantined(job, str(error)))
+        for outcome in _propagate_isolating(loaded, config, sink, encoder, device):
+            record(outcome)
+    return outcomes
+
+
+def _quarantined(job: ImageJob, reason: str) -> ImageOutcome:
+    return ImageOutcome(job.image_id, job.name, "quarantined", reason=reason, uri=job.uri)
+
+
+def _propagate_isolating(loaded, config, sink, encoder, device) -> list[ImageOutcome]:
+    """One engine call for the batch; if the engine rejects an input (ValueError), image by
+    image, so that only the bad one is quarantined."""
+    if not loaded:
+        return []
+    try:
+        return _propagate_and_write(loaded, config, sink, encoder, device)
+    except ValueError as error:
+        if len(loaded) == 1:
+            return [_quarantined(loaded[0][0], str(error))]
+    return [o for one in loaded for o in _propagate_isolating([one], config, sink, encoder, device)]
+
+
+def _propagate_and_write(loaded, config, sink, encoder, device) -> list[ImageOutcome]:
+    started = time.perf_counter()
+    results = propagate_halving_on_oom(
+        [image for _, image in loaded], [job.points for job, _ in loaded], config, encoder, device
+    )
+    seconds = (time.perf_counter() - started) / len(loaded)
+    outcomes = []
+    for (job, image), result in zip(loaded, results, strict=True):
+        sink.write(job, image, result)
+        outcomes.append(ImageOutcome(job.image_id, job.name, "computed", seconds=seconds))
+    return outcomes
+
+
+def propagate_halving_on_oom(
+    images: list[np.ndarray],
+    points: list[Points],
+    config: PropagationConfig,
+    encoder: Any,
+    device: str,
+) -> list[PropagationResult]:
+    """The engine over all ``images``; on CUDA out-of-memory again with half the batch, until
+    one image at a time does not fit (then the error is raised: a retry may find more memory)."""
+    import torch
+
+    from plas.engine.pipeline import propagate
+
+    batch_size = len(images)
+    while True:
+        try:
+            return propagate(images, points, config, device=device, encoder=encoder,
+                             batch_size=batch_size)  # fmt: skip
+        except torch.cuda.OutOfMemoryError:
+            if batch_size == 1:
+                raise
+            torch.cuda.empty_cache()
+            batch_size = max(1, batch_size // 2)
+
+
+def quarantine_outcomes(root: str, survey: str, outcomes: Sequence[ImageOutcome]) -> int:
+    """Record the quarantined images of a run in the survey's quarantine table."""
+    from plas.store.parquet import append_quarantine
+
+    rejected = [o.rejection() for o in outcomes if o.status == "quarantined"]
+    return append_quarantine(root, survey, rejected) if rejected else 0
