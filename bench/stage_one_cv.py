@@ -66,7 +66,6 @@ from plas.report.benchmark import downscale_pair
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PHOTO_PREFIX = 10  # tiles of one EilatMixx photo share their first 10 characters
-UNTUNED_FROM = 300  # the members' conflict weights were calibrated at 300 points
 BASELINES = ("nearest", "feature-xy-nn", "coralseg", "fast-multilevel")
 RULES = {
     "similarity": {"unlabelled_rule": "similarity"},
@@ -152,15 +151,17 @@ def run_plas(
     cache: Cache,
     num_classes: int,
     log: Callable[[str], None],
+    tune_below: int,
 ) -> None:
-    """Every (factor, rule) PLAS variant; one propagation per factor, rules re-scored on its
+    """Every (factor, rule) PLAS variant (factors other than 1 only below ``tune_below``
+    points); one propagation per factor, rules re-scored on its
     segments (the rule does not change the superpixels)."""
     base = PropagationConfig()
     engine = base.engine.model_copy(update={"density": "fixed"})
     encoder = build_encoder(engine)
     for count in counts:
         classifiers = _survey_classifiers(tiles, count, draws, engine, encoder, num_classes)
-        for factor in factors if count < UNTUNED_FROM else [1.0]:
+        for factor in factors if count < tune_below else [1.0]:
             members = tuple(
                 m.model_copy(update={"conflict_weight": m.conflict_weight * factor}) for m in base.members
             )
@@ -268,6 +269,62 @@ def _multilevel_mask(levels: np.ndarray, points: Points, shape, method: str) -> 
     return resample_nearest(mask, shape)
 
 
+ENCODER_POINTS = 100  # the points-only encoder learns from this many points per training tile
+
+
+def encoder_method(labels: str) -> str:
+    return f"plas encoder-{labels}"
+
+
+def run_trained_encoders(
+    tiles: Sequence[Tile],
+    folds: dict[str, int],
+    counts: Sequence[int],
+    draws: int,
+    cache: Cache,
+    num_classes: int,
+    log: Callable[[str], None],
+    iterations: int | None = None,
+) -> None:
+    """Per held-out fold, an encoder trained on the other folds' dense masks and one trained on
+    their points only (``ENCODER_POINTS`` per tile, draw 0), then PLAS with each on the fold."""
+    from plas.config import EncoderTrainConfig
+    from plas.encoder.data import EncoderSample
+    from plas.encoder.train import fit_encoder
+
+    for fold in sorted(set(folds.values())):
+        train = [t for t in tiles if folds[t.photo] != fold]
+        test = [t for t in tiles if folds[t.photo] == fold]
+        for labels in ("dense", "points"):
+            method = encoder_method(labels)
+            if all(cache.has(method, c, t.name, d) for c in counts for t in test for d in range(draws)):
+                continue
+            samples = [
+                EncoderSample(t.image, t.mask if labels == "dense" else draw_points(t, ENCODER_POINTS, 0), t.name)
+                for t in train
+            ]  # fmt: skip
+            started = time.perf_counter()
+            trained = fit_encoder(
+                samples, EncoderTrainConfig(labels=labels, scale=1.0, **({"iterations": iterations} if iterations else {})),
+                out_dir=cache.folder / "encoders" / f"fold{fold}-{labels}", progress=log,
+            )  # fmt: skip
+            log(f"encoder fold {fold} {labels}: {time.perf_counter() - started:.0f} s")
+            config = PropagationConfig()
+            config = config.model_copy(
+                update={"engine": config.engine.model_copy(update={"weights": trained.weights})}
+            )
+            encoder = build_encoder(config.engine)
+            for count in counts:
+                for tile in test:
+                    for draw in range(draws):
+                        if cache.has(method, count, tile.name, draw):
+                            continue
+                        points = draw_points(tile, count, draw)
+                        mask = propagate(tile.image, points, config, encoder=encoder).mask
+                        cache.put(method, count, tile.name, draw, confusion_matrix(mask, tile.mask, num_classes))
+            cache.save()
+
+
 def pooled_miou(cache: Cache, method: str, count: int, tiles: Sequence[str], draw: int) -> float:
     table = cache.table(method, count)
     return 100 * scores(sum(table[f"{tile}|{draw}"] for tile in tiles)).miou
@@ -327,6 +384,10 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
         if cache.table(plas_method(factor, "similarity"), count):
             shipped[count] = [pooled_miou(cache, plas_method(factor, "similarity"), count, names, d) for d in range(draws)]
     row("plas shipped (density auto)", shipped)
+    for labels in ("dense", "points"):
+        method = encoder_method(labels)
+        trained = [c for c in counts if len(cache.table(method, c)) == len(names) * draws]
+        row(f"plas + {labels} encoder (cv)", {c: [pooled_miou(cache, method, c, names, d) for d in range(draws)] for c in trained})
     header = f"{'method':<28}" + "".join(f"{c:>13}" for c in counts)
     print(f"EilatMixx {len(tiles)} tiles, {len(set(folds.values()))} photo folds, {draws} draws; mIoU mean ±std over draws")
     print(header)
@@ -425,11 +486,24 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--draws", type=int, default=5)
     parser.add_argument("--folds", type=int, default=3)
     parser.add_argument("--factors", default="1,0.01", help="conflict factors the cv may pick")
+    parser.add_argument(
+        "--tune-below", type=int, default=50,
+        help="try factors other than 1 only below this many points (the members' weights were "
+        "calibrated at 300)",
+    )  # fmt: skip
     parser.add_argument("--baselines", default=",".join(BASELINES))
     parser.add_argument("--limit", type=int, help="first N tiles only (smoke test)")
     parser.add_argument("--cache", type=Path, default=REPO_ROOT / "var" / "bench" / "stage_one_cv")
     parser.add_argument("--table-only", action="store_true", help="print from the cache")
     parser.add_argument("--moorea", action="store_true", help="the Moorea held-out point table only")
+    parser.add_argument(
+        "--encoders", default="", help="point counts at which to train and score per-fold "
+        "encoders (dense masks and points only), e.g. 100,300; none by default"
+    )  # fmt: skip
+    parser.add_argument("--encoder-iterations", type=int, help="default: EncoderTrainConfig's")
+    parser.add_argument(
+        "--encoders-only", action="store_true", help="only train and score the encoders"
+    )
     return parser.parse_args(argv)
 
 
@@ -455,13 +529,19 @@ def main(argv: list[str] | None = None) -> int:
     def log(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
 
+    encoder_counts = [int(c) for c in args.encoders.split(",") if c]
+    if args.encoders_only:
+        run_trained_encoders(tiles, folds, encoder_counts, args.draws, cache, num_classes, log,
+                             args.encoder_iterations)  # fmt: skip
+        return 0
     if not args.table_only:
         run_baselines(tiles, counts, args.draws, baselines, cache, num_classes, log)
-        run_plas(tiles, counts, args.draws, factors, cache, num_classes, log)
+        run_plas(tiles, counts, args.draws, factors, cache, num_classes, log, args.tune_below)
+        run_trained_encoders(tiles, folds, encoder_counts, args.draws, cache, num_classes, log,
+                             args.encoder_iterations)  # fmt: skip
     print_table(cache, tiles, folds, counts, args.draws, factors, baselines)
     return 0
 
 
 if __name__ == "__main__":
-    torch.set_grad_enabled(False)
     sys.exit(main())

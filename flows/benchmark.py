@@ -13,7 +13,7 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import NO_CACHE
 from pydantic import Field
 
-from flows.params import SurveyParams
+from plas_flows.params import SurveyParams
 from plas.catalog import load_catalog
 from plas.report import DEFAULT_METHODS, DEFAULT_POINTS
 
@@ -29,7 +29,12 @@ class BenchmarkParams(SurveyParams):
 @task(name="run-benchmark", cache_policy=NO_CACHE)
 def benchmark_task(params: BenchmarkParams) -> dict[str, Any]:
     """Load the survey's images and dense masks, run every method, write the outputs."""
-    from plas.report.benchmark import load_benchmark_data, run_benchmark, table_markdown, write_benchmark
+    from plas.report.benchmark import (
+        load_benchmark_data,
+        run_benchmark,
+        table_markdown,
+        write_benchmark,
+    )
 
     logger = get_run_logger()
     catalog = load_catalog(params.catalog)

@@ -14,9 +14,9 @@ from prefect import flow, get_run_logger, task
 from prefect.cache_policies import CacheKeyFnPolicy
 from prefect.tasks import exponential_backoff
 
-from flows import runtime
-from flows.params import TrainEncoderParams
-from flows.retry import is_transient
+from plas_flows import runtime
+from plas_flows.params import TrainEncoderParams
+from plas_flows.retry import is_transient
 from plas.catalog import load_catalog
 
 

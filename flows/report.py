@@ -77,10 +77,8 @@ def _overlay_lines(catalog: Catalog, survey: str) -> list[str]:
     from plas.store import parquet
     from plas.store.masks import MaskStore
 
-    from flows.propagate import mask_store_root
-
     root = catalog.storage.root
-    store = MaskStore(mask_store_root(catalog))
+    store = MaskStore(catalog.storage.root)
     images = parquet.read_images(root, survey).sort_values("name")
     points = parquet.read_points(root, survey)
     labelset: LabelSet = parquet.read_labelset(root, survey)

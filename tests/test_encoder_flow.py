@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from flows.params import TrainEncoderParams
+from plas_flows.params import TrainEncoderParams
 from plas.catalog import load_catalog
 from plas.ingest import ingest_catalog
 REPO = Path(__file__).resolve().parents[1]
@@ -43,7 +43,7 @@ def test_deployment_names_the_flow_with_valid_parameters() -> None:
 def test_second_flow_run_is_a_task_cache_hit(tmp_path: Path) -> None:
     from prefect.testing.utilities import prefect_test_harness
 
-    from flows.encoder import train_encoder
+    from plas_flows.encoder import train_encoder
 
     path = tmp_path / "catalog.yaml"
     path.write_text(CATALOG.format(root=tmp_path / "var", demo=tmp_path / "demo"))

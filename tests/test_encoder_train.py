@@ -20,7 +20,7 @@ from plas.engine.features import build_encoder, load_encoder_state
 from plas.images import read_image
 from plas.labels.masks import read_index_mask
 from plas.segment.card import read_card
-from plas.version import __version__
+from plas.version import code_version
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -84,7 +84,7 @@ def test_killed_training_resumes_from_its_checkpoint(eilat_dir: Path, tmp_path: 
     assert set(load_encoder_state(result.weights, encoder)) == set(encoder.state_dict())
     build_encoder(engine)
     card = read_card(result.weights)
-    assert card["code_version"] == __version__ and card["cache_key"] == result.cache_key
+    assert card["code_version"] == code_version() and card["cache_key"] == result.cache_key
     assert card["metrics"]["iterations"] == finish and card["parameters"]["labels"] == "dense"
 
 

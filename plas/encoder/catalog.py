@@ -8,8 +8,6 @@ held-out evaluation) never sees an encoder trained on their labels.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -18,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from plas.cache_keys import stable_hash
 from plas.catalog import Catalog
 from plas.config import EncoderTrainConfig, PropagationConfig
 from plas.encoder.data import EncoderSample
@@ -50,10 +49,8 @@ class EncoderImages:
         if self.points is not None:
             columns = ["survey", "image_id", "row", "column", "class_index"]
             ordered = self.points[columns].sort_values(columns, ignore_index=True)
-            payload["points"] = hashlib.sha256(
-                pd.util.hash_pandas_object(ordered, index=False).to_numpy().tobytes()
-            ).hexdigest()
-        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+            payload["points"] = stable_hash(pd.util.hash_pandas_object(ordered, index=False).to_numpy())
+        return stable_hash(payload)
 
 
 def encoder_images(

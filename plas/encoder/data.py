@@ -9,7 +9,6 @@ every point is scored each iteration for the price of one split.
 
 from __future__ import annotations
 
-import hashlib
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -18,6 +17,7 @@ import numpy as np
 import torch
 
 from plas.baselines.common import points_to_working
+from plas.cache_keys import stable_hash
 from plas.labels import IGNORE
 from plas.labels.points import Points
 from plas.segment.data import rescale_image, rescale_mask, scaled_size
@@ -88,17 +88,14 @@ def rescaled(sample: EncoderSample, scale: float) -> EncoderSample:
 
 def samples_hash(samples: Sequence[EncoderSample]) -> str:
     """SHA-256 over every image's and label's bytes, in order: the data part of the cache key."""
-    digest = hashlib.sha256()
+    arrays = []
     for sample in samples:
-        arrays = [sample.image]
+        arrays.append(sample.image)
         if isinstance(sample.labels, Points):
             arrays += [sample.labels.rows, sample.labels.cols, sample.labels.classes]
         else:
             arrays.append(sample.labels)
-        for array in arrays:
-            digest.update(str(array.shape).encode())
-            digest.update(np.ascontiguousarray(array).tobytes())
-    return digest.hexdigest()
+    return stable_hash(*arrays)
 
 
 def crop_side(samples: Sequence[EncoderSample], crop_size: int) -> int:

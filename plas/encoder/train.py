@@ -16,7 +16,6 @@ cache key (data hash, parameters, code version): a call whose key matches return
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import time
@@ -28,6 +27,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from plas.cache_keys import cache_key
 from plas.config import EncoderTrainConfig, PropagationConfig
 from plas.encoder.data import (
     CropBatch,
@@ -43,7 +43,7 @@ from plas.engine.features import build_encoder
 from plas.engine.grid import Grid, grid_for
 from plas.segment.card import build_card, card_path, file_sha256, write_card
 from plas.segment.model import atomic_save, autocast, resolve_device, uses_grad_scaler
-from plas.version import __version__
+from plas.version import code_version
 
 log = logging.getLogger(__name__)
 
@@ -88,8 +88,7 @@ class EncoderTrainResult:
 
 def training_key(data_hash: str, config: EncoderTrainConfig, propagation: PropagationConfig) -> str:
     """Cache key of a training: the data, every parameter, the starting encoder and the code."""
-    payload = json.dumps(_parameters(config, propagation), sort_keys=True)
-    return hashlib.sha256(f"{data_hash}\n{payload}\n{__version__}".encode()).hexdigest()
+    return cache_key("encoder", data_hash, _parameters(config, propagation))
 
 
 def cached_result(weights: Path, key: str) -> EncoderTrainResult | None:
@@ -282,7 +281,7 @@ def _save_checkpoint(path, encoder, optimizer, scaler, history, initial, config,
                      data_hash):
     atomic_save(
         {
-            "code_version": __version__,
+            "code_version": code_version(),
             "data_hash": data_hash,
             "config": config.model_dump(mode="json"),
             "parameters": _parameters(config, propagation),
