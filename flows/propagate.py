@@ -28,11 +28,15 @@ from prefect.tasks import exponential_backoff
 from pydantic import BaseModel
 
 from plas.catalog import Catalog, load_catalog
+from plas.config import PropagationConfig
+from plas.engine.survey import SurveyClassifier
 from plas.stage_one import (
     ImageJob,
     ImageOutcome,
+    fit_jobs_classifier,
     mask_attributes,
     quarantine_outcomes,
+    survey_evidence_key,
     survey_jobs,
 )
 from plas.store import parquet
@@ -88,8 +92,33 @@ def propagate_shard_task(shard: Shard, index: int, resources: dict[str, float] |
     return future.result()
 
 
+def _classifier_cache_key(context: Any, parameters: dict[str, Any]) -> str:
+    return survey_evidence_key(parameters["jobs"])
+
+
+@task(
+    name="fit-survey-classifier",
+    cache_policy=CacheKeyFnPolicy(cache_key_fn=_classifier_cache_key),
+    persist_result=True,
+    retries=2,
+    retry_condition_fn=is_transient,
+)
+def fit_survey_classifier_task(
+    jobs: list[ImageJob], config: PropagationConfig, num_classes: int
+) -> SurveyClassifier:
+    """Fit the 'survey' rule's classifier once per survey (cached by every image and point)."""
+    from plas.engine.features import build_encoder
+
+    return fit_jobs_classifier(jobs, config, num_classes, encoder=build_encoder(config.engine))
+
+
 def make_shards(
-    catalog: Catalog, survey: str, jobs: list[ImageJob], batch_size: int, overwrite: bool = False
+    catalog: Catalog,
+    survey: str,
+    jobs: list[ImageJob],
+    batch_size: int,
+    overwrite: bool = False,
+    survey_classifier: SurveyClassifier | None = None,
 ) -> list[Shard]:
     root = catalog.storage.root
     labelset = parquet.read_labelset(root, survey)
@@ -104,6 +133,7 @@ def make_shards(
             mask_attrs=attrs,
             plugin_name=plugin_name(config.engine),
             overwrite=overwrite,
+            survey_classifier=survey_classifier,
         )
         for start in range(0, len(jobs), batch_size)
     ]
@@ -117,7 +147,19 @@ def propagate_survey(params: PropagateParams) -> PropagationSummary:
     catalog = load_catalog(params.catalog)
     jobs = survey_jobs(catalog, params.survey)
     batch_size = params.batch_size or catalog.compute.batch_size
-    shards = make_shards(catalog, params.survey, jobs, batch_size, overwrite=params.refresh_cache)
+    classifier = None
+    labelset = parquet.read_labelset(catalog.storage.root, params.survey)
+    config = catalog.propagation_for(params.survey, labelset)
+    if config.engine.unlabelled_rule == "survey":
+        fit = fit_survey_classifier_task.with_options(
+            result_storage=runtime.result_storage(catalog.storage.root),
+            refresh_cache=params.refresh_cache,
+        )
+        classifier = fit(jobs, config, len(labelset))
+    shards = make_shards(
+        catalog, params.survey, jobs, batch_size, overwrite=params.refresh_cache,
+        survey_classifier=classifier,
+    )  # fmt: skip
     shard_task = propagate_shard_task.with_options(
         result_storage=runtime.result_storage(catalog.storage.root),
         refresh_cache=params.refresh_cache,

@@ -15,6 +15,7 @@ from distributed import WorkerPlugin, get_worker
 
 from plas.cache_keys import cache_key
 from plas.config import EngineConfig, PropagationConfig
+from plas.engine.survey import SurveyClassifier
 from plas.stage_one import ImageJob, ImageOutcome, SurveyStore, propagate_jobs
 
 
@@ -29,6 +30,7 @@ class Shard:
     mask_attrs: dict[str, Any] = field(default_factory=dict)
     plugin_name: str = ""
     overwrite: bool = False  # recompute images even where the store has them under their key
+    survey_classifier: SurveyClassifier | None = None  # the 'survey' unlabelled rule's
 
     @property
     def key(self) -> str:
@@ -97,5 +99,5 @@ def propagate_shard(shard: Shard) -> list[ImageOutcome]:
     sink = SurveyStore(shard.store_root, shard.survey, shard.mask_attrs, shard.overwrite)
     return propagate_jobs(
         shard.jobs, shard.config, sink, encoder=plugin.encoder, device=plugin.device,
-        batch_size=max(1, len(shard.jobs)),
+        batch_size=max(1, len(shard.jobs)), survey_classifier=shard.survey_classifier,
     )  # fmt: skip

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
@@ -23,6 +23,7 @@ from plas.cache_keys import cache_key
 from plas.catalog import Catalog
 from plas.config import PropagationConfig
 from plas.engine.result import PropagationResult
+from plas.engine.survey import SurveyClassifier
 from plas.labels.labelset import LabelSet
 from plas.labels.points import Points
 from plas.quarantine import Rejection
@@ -97,7 +98,45 @@ def survey_jobs(catalog: Catalog, survey: str) -> list[ImageJob]:
         image_points = Points(*(rows[c].to_numpy(np.int32) for c in POINT_COLUMNS))
         key = mask_key(image.image_id, image_points, config)
         jobs.append(ImageJob(image.image_id, image.name, image.uri, image_points, key))
+    if config.engine.unlabelled_rule == "survey":
+        # Every mask then depends on every image's points (through the survey classifier).
+        evidence = survey_evidence_key(jobs)
+        jobs = [replace(job, key=cache_key("mask", job.key, evidence)) for job in jobs]
     return jobs
+
+
+def survey_evidence_key(jobs: Sequence[ImageJob]) -> str:
+    """What the survey classifier is fitted from: every image and its points (the job keys)."""
+    return cache_key("survey-classifier", sorted(job.key for job in jobs))
+
+
+def fit_jobs_classifier(
+    jobs: Sequence[ImageJob],
+    config: PropagationConfig,
+    num_classes: int,
+    *,
+    encoder: Any,
+    device: str = "cpu",
+) -> SurveyClassifier:
+    """The survey classifier of the ``survey`` unlabelled rule, fitted on every point of every
+    readable job (unreadable images are left to :func:`propagate_jobs` to quarantine)."""
+    from plas.engine.survey import fit_survey_classifier, point_features
+    from plas.images import ImageError, read_image
+
+    features, classes = [], []
+    for job in jobs:
+        if len(job.points) == 0:
+            continue
+        try:
+            image = read_image(job.uri, name=job.uri)
+        except (ImageError, FileNotFoundError):
+            continue
+        rows, labels = point_features([image], [job.points], config.engine, encoder, device)
+        features.append(rows)
+        classes.append(labels)
+    if not features:
+        raise ValueError("no readable image with points to fit the survey classifier on")
+    return fit_survey_classifier(np.concatenate(features), np.concatenate(classes), num_classes)
 
 
 @dataclass(frozen=True)
@@ -163,10 +202,12 @@ def propagate_jobs(
     device: str = "cpu",
     batch_size: int = 4,
     on_outcome: Callable[[ImageOutcome], None] | None = None,
+    survey_classifier: SurveyClassifier | None = None,
 ) -> list[ImageOutcome]:
     """Propagate and write every job not already in ``sink``, ``batch_size`` images per engine
     call; one outcome per job. Unreadable images and images the engine refuses are outcomes
-    (status "quarantined", with the reason), never exceptions."""
+    (status "quarantined", with the reason), never exceptions. ``survey_classifier``: see
+    :func:`fit_jobs_classifier` (the ``survey`` unlabelled rule needs it)."""
     from plas.images import ImageError, read_image
 
     outcomes: list[ImageOutcome] = []
@@ -184,6 +225,7 @@ def propagate_jobs(
             record(ImageOutcome(job.image_id, job.name, "no_points"))
         else:
             pending.append(job)
+    engine = _Engine(config, encoder, device, survey_classifier)
     for start in range(0, len(pending), batch_size):
         loaded = []
         for job in pending[start : start + batch_size]:
@@ -191,7 +233,7 @@ def propagate_jobs(
                 loaded.append((job, read_image(job.uri, name=job.uri)))
             except (ImageError, FileNotFoundError) as error:
                 record(_quarantined(job, str(error)))
-        for outcome in _propagate_isolating(loaded, config, sink, encoder, device):
+        for outcome in _propagate_isolating(loaded, sink, engine):
             record(outcome)
     return outcomes
 
@@ -200,24 +242,35 @@ def _quarantined(job: ImageJob, reason: str) -> ImageOutcome:
     return ImageOutcome(job.image_id, job.name, "quarantined", reason=reason, uri=job.uri)
 
 
-def _propagate_isolating(loaded, config, sink, encoder, device) -> list[ImageOutcome]:
+@dataclass(frozen=True)
+class _Engine:
+    """What every engine call of a run shares."""
+
+    config: PropagationConfig
+    encoder: Any
+    device: str
+    survey_classifier: SurveyClassifier | None
+
+
+def _propagate_isolating(loaded, sink, engine: _Engine) -> list[ImageOutcome]:
     """One engine call for the batch; if the engine rejects an input (ValueError), image by
     image, so that only the bad one is quarantined."""
     if not loaded:
         return []
     try:
-        return _propagate_and_write(loaded, config, sink, encoder, device)
+        return _propagate_and_write(loaded, sink, engine)
     except ValueError as error:
         if len(loaded) == 1:
             return [_quarantined(loaded[0][0], str(error))]
-    return [o for one in loaded for o in _propagate_isolating([one], config, sink, encoder, device)]
+    return [o for one in loaded for o in _propagate_isolating([one], sink, engine)]
 
 
-def _propagate_and_write(loaded, config, sink, encoder, device) -> list[ImageOutcome]:
+def _propagate_and_write(loaded, sink, engine: _Engine) -> list[ImageOutcome]:
     started = time.perf_counter()
     results = propagate_halving_on_oom(
-        [image for _, image in loaded], [job.points for job, _ in loaded], config, encoder, device
-    )
+        [image for _, image in loaded], [job.points for job, _ in loaded], engine.config,
+        engine.encoder, engine.device, engine.survey_classifier,
+    )  # fmt: skip
     seconds = (time.perf_counter() - started) / len(loaded)
     outcomes = []
     for (job, image), result in zip(loaded, results, strict=True):
@@ -232,6 +285,7 @@ def propagate_halving_on_oom(
     config: PropagationConfig,
     encoder: Any,
     device: str,
+    survey_classifier: SurveyClassifier | None = None,
 ) -> list[PropagationResult]:
     """The engine over all ``images``; on CUDA out-of-memory again with half the batch, until
     one image at a time does not fit (then the error is raised: a retry may find more memory)."""
@@ -243,7 +297,7 @@ def propagate_halving_on_oom(
     while True:
         try:
             return propagate(images, points, config, device=device, encoder=encoder,
-                             batch_size=batch_size)  # fmt: skip
+                             batch_size=batch_size, survey_classifier=survey_classifier)  # fmt: skip
         except torch.cuda.OutOfMemoryError:
             if batch_size == 1:
                 raise

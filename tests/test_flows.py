@@ -219,3 +219,32 @@ def test_benchmark_flow_writes_outputs(tmp_path, suim_dir, prefect_api):
     assert [(r["method"], r["points_per_image"]) for r in outcome["rows"]] == [("nearest", 10), ("nearest", 25)]
     assert all(0 <= r["miou"] <= 1 for r in outcome["rows"])
     assert all(Path(path).is_file() for path in outcome["files"].values())
+
+
+def test_survey_rule_fits_one_classifier_per_survey_and_reruns_are_cache_hits(
+    tmp_path, suim_dir, prefect_api, scheduler
+):
+    """The 'survey' unlabelled rule: one cached classifier step before propagation; every mask
+    depends on every image's points, so a grown survey recomputes every mask."""
+    catalog = write_catalog(tmp_path, suim_dir, n_images=3)
+    text = catalog.read_text().replace("max_steps: 10}", "max_steps: 10, unlabelled_rule: survey}")
+    catalog.write_text(text)
+    ingest(catalog)
+    params = PropagateParams(catalog=str(catalog), survey=SURVEY)
+
+    first = propagate_survey(params)
+    assert first.computed == 3
+    root = load_catalog(catalog).storage.root
+    image_id = parquet.read_images(root, SURVEY)["image_id"].iloc[0]
+    assert MaskStore(root).attrs(SURVEY, image_id)["parameters"]["engine"]["unlabelled_rule"] == "survey"
+    written = stored(catalog)
+
+    second = propagate_survey(params)
+    assert second.computed == 0 and second.images_from_cache == 3
+    assert stored(catalog) == written
+
+    add_images(tmp_path, suim_dir, suim_names(suim_dir)[3:4])
+    ingest(catalog)
+    grown = propagate_survey(params)
+    assert grown.images == 4 and grown.computed == 4
+    assert_one_intact_mask_per_image(catalog)

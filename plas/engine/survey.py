@@ -102,7 +102,7 @@ def point_features(
             continue
         height, width = image.shape[:2]
         proc_height, proc_width = processing_size(height, width, config.max_side)
-        pixels = torch.from_numpy(np.ascontiguousarray(image)).to(device)[None]
+        pixels = torch.from_numpy(np.stack([image])).to(device)  # a copy: images may be read-only
         pixels = resize_to_processing(pixels, (proc_height, proc_width))
         grid = grid_for(proc_height, proc_width, config.num_superpixels)
         features = encode(pixels, grid, fast, config)[0]  # [n, C_T]
