@@ -285,9 +285,11 @@ def run_trained_encoders(
     num_classes: int,
     log: Callable[[str], None],
     iterations: int | None = None,
+    dense_counts: Sequence[int] | None = None,
 ) -> None:
     """Per held-out fold, an encoder trained on the other folds' dense masks and one trained on
-    their points only (``ENCODER_POINTS`` per tile, draw 0), then PLAS with each on the fold."""
+    their points only (``ENCODER_POINTS`` per tile, draw 0), then PLAS with each on the fold at
+    ``counts`` (the dense encoder at ``dense_counts`` when given)."""
     from plas.config import EncoderTrainConfig
     from plas.encoder.data import EncoderSample
     from plas.encoder.train import fit_encoder
@@ -297,7 +299,8 @@ def run_trained_encoders(
         test = [t for t in tiles if folds[t.photo] == fold]
         for labels in ("dense", "points"):
             method = encoder_method(labels)
-            if all(cache.has(method, c, t.name, d) for c in counts for t in test for d in range(draws)):
+            label_counts = dense_counts if labels == "dense" and dense_counts else counts
+            if all(cache.has(method, c, t.name, d) for c in label_counts for t in test for d in range(draws)):
                 continue
             samples = [
                 EncoderSample(t.image, t.mask if labels == "dense" else draw_points(t, ENCODER_POINTS, 0), t.name)
@@ -314,7 +317,7 @@ def run_trained_encoders(
                 update={"engine": config.engine.model_copy(update={"weights": trained.weights})}
             )
             encoder = build_encoder(config.engine)
-            for count in counts:
+            for count in label_counts:
                 for tile in test:
                     for draw in range(draws):
                         if cache.has(method, count, tile.name, draw):
@@ -501,6 +504,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "encoders (dense masks and points only), e.g. 100,300; none by default"
     )  # fmt: skip
     parser.add_argument("--encoder-iterations", type=int, help="default: EncoderTrainConfig's")
+    parser.add_argument("--dense-encoders", default="", help="counts for the dense encoder "
+                        "(default: those of --encoders)")
     parser.add_argument(
         "--encoders-only", action="store_true", help="only train and score the encoders"
     )
@@ -531,8 +536,9 @@ def main(argv: list[str] | None = None) -> int:
 
     encoder_counts = [int(c) for c in args.encoders.split(",") if c]
     if args.encoders_only:
+        dense_counts = [int(c) for c in args.dense_encoders.split(",") if c]
         run_trained_encoders(tiles, folds, encoder_counts, args.draws, cache, num_classes, log,
-                             args.encoder_iterations)  # fmt: skip
+                             args.encoder_iterations, dense_counts)  # fmt: skip
         return 0
     if not args.table_only:
         run_baselines(tiles, counts, args.draws, baselines, cache, num_classes, log)
