@@ -363,37 +363,60 @@ def cross_validated(
     return per_draw, chosen
 
 
+def complete_draws(cache: Cache, method: str, count: int, names: Sequence[str], draws: int) -> int:
+    """How many leading draws ``method`` has for every tile at ``count``."""
+    table = cache.table(method, count)
+    done = 0
+    while done < draws and all(f"{name}|{done}" in table for name in names):
+        done += 1
+    return done
+
+
 def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
+    """One row per method, one column per count. At each count every row uses the same draws:
+    those that PLAS fixed has for every tile (a shortened run prints how many)."""
     names = [t.name for t in tiles]
+    fixed = plas_method(1.0, "similarity")
+    draws_at = {c: complete_draws(cache, fixed, c, names, draws) for c in counts}
+    counts = [c for c in counts if draws_at[c]]
     rows: list[tuple[str, dict[int, str]]] = []
 
-    def row(label: str, values: dict[int, list[float]]) -> None:
-        rows.append((label, {c: f"{np.mean(v):5.1f} ±{np.std(v):4.1f}" for c, v in values.items()}))
+    def row(label: str, method: str | None = None, values: dict[int, list[float]] | None = None):
+        if method is not None:
+            values = {
+                c: [pooled_miou(cache, method, c, names, d) for d in range(draws_at[c])]
+                for c in counts
+                if complete_draws(cache, method, c, names, draws_at[c]) == draws_at[c]
+            }
+        cells = {c: f"{np.mean(v):5.1f} ±{np.std(v):4.1f}" for c, v in (values or {}).items()}
+        rows.append((label, cells))
 
     for method in baselines:
-        row(method, {c: [pooled_miou(cache, method, c, names, d) for d in range(draws)] for c in counts})
-    row("plas fixed", {c: [pooled_miou(cache, plas_method(1.0, "similarity"), c, names, d) for d in range(draws)] for c in counts})
+        row(method, method)
+    row("plas fixed", fixed)
     choices: dict[str, dict[int, list[str]]] = defaultdict(dict)
     for label, rules in (("plas density (cv)", ["similarity"]), ("plas density+rule (cv)", list(RULES))):
         values = {}
         for count in counts:
-            present = [f for f in factors if cache.table(plas_method(f, "similarity"), count)]
-            candidates = [plas_method(f, r) for f, r in itertools.product(present, rules)]
-            values[count], choices[label][count] = cross_validated(cache, candidates, count, tiles, folds, draws)
-        row(label, values)
-    shipped = {}
-    for count in counts:
-        factor = conflict_scale(count)
-        if cache.table(plas_method(factor, "similarity"), count):
-            shipped[count] = [pooled_miou(cache, plas_method(factor, "similarity"), count, names, d) for d in range(draws)]
-    row("plas shipped (density auto)", shipped)
+            candidates = [
+                plas_method(f, r) for f, r in itertools.product(factors, rules)
+                if complete_draws(cache, plas_method(f, r), count, names, draws_at[count]) == draws_at[count]
+            ]  # fmt: skip
+            values[count], choices[label][count] = cross_validated(
+                cache, candidates, count, tiles, folds, draws_at[count]
+            )
+        row(label, values=values)
+    shipped = {
+        c: [pooled_miou(cache, plas_method(conflict_scale(c), "similarity"), c, names, d) for d in range(draws_at[c])]
+        for c in counts
+        if complete_draws(cache, plas_method(conflict_scale(c), "similarity"), c, names, draws_at[c]) == draws_at[c]
+    }  # fmt: skip
+    row("plas shipped (density auto)", values=shipped)
     for labels in ("dense", "points"):
-        method = encoder_method(labels)
-        trained = [c for c in counts if len(cache.table(method, c)) == len(names) * draws]
-        row(f"plas + {labels} encoder (cv)", {c: [pooled_miou(cache, method, c, names, d) for d in range(draws)] for c in trained})
-    header = f"{'method':<28}" + "".join(f"{c:>13}" for c in counts)
-    print(f"EilatMixx {len(tiles)} tiles, {len(set(folds.values()))} photo folds, {draws} draws; mIoU mean ±std over draws")
-    print(header)
+        row(f"plas + {labels} encoder (cv)", encoder_method(labels))
+    print(f"EilatMixx {len(tiles)} tiles, {len(set(folds.values()))} photo folds; mIoU, mean ±std over point draws")
+    print(f"{'draws':<28}" + "".join(f"{draws_at[c]:>13}" for c in counts))
+    print(f"{'method':<28}" + "".join(f"{c:>13}" for c in counts))
     for label, values in rows:
         print(f"{label:<28}" + "".join(f"{values.get(c, '-'):>13}" for c in counts))
     for label, per_count in choices.items():
@@ -504,6 +527,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "encoders (dense masks and points only), e.g. 100,300; none by default"
     )  # fmt: skip
     parser.add_argument("--encoder-iterations", type=int, help="default: EncoderTrainConfig's")
+    parser.add_argument("--skip-plas", action="store_true", help="baselines only")
     parser.add_argument("--dense-encoders", default="", help="counts for the dense encoder "
                         "(default: those of --encoders)")
     parser.add_argument(
@@ -542,7 +566,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if not args.table_only:
         run_baselines(tiles, counts, args.draws, baselines, cache, num_classes, log)
-        run_plas(tiles, counts, args.draws, factors, cache, num_classes, log, args.tune_below)
+        if not args.skip_plas:
+            run_plas(tiles, counts, args.draws, factors, cache, num_classes, log, args.tune_below)
         run_trained_encoders(tiles, folds, encoder_counts, args.draws, cache, num_classes, log,
                              args.encoder_iterations)  # fmt: skip
     print_table(cache, tiles, folds, counts, args.draws, factors, baselines)

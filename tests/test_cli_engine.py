@@ -211,6 +211,29 @@ def test_propagate_uses_the_weights_file_like_the_library_does(
     assert "broken.pt" in capsys.readouterr().err
 
 
+def test_propagate_with_the_survey_rule_matches_the_library(survey: Path, tmp_path: Path) -> None:
+    """--unlabelled-rule survey fits one classifier on every image's points first, as the
+    library's fit_jobs_classifier does, and gives the library's masks."""
+    from plas.engine.survey import fit_survey_classifier, point_features
+
+    out = tmp_path / "out"
+    args = propagate_args(survey, survey / "images", survey / "points.csv", out)
+    assert main([*args, "--single", "--max-side", "100", "--unlabelled-rule", "survey"]) == 0
+
+    labelset = read_labelset(survey / "labelset.txt", "index_names")
+    table, _ = read_coralnet_points(survey / "points.csv", labelset)
+    points = points_by_image(table)
+    engine = EngineConfig(max_side=100, unlabelled_rule="survey")
+    config = PropagationConfig(engine=engine, ensemble=False)
+    images = [read_image(survey / "images" / name) for name in TILES]
+    encoder = build_encoder(engine)
+    features, classes = point_features(images, [points[n] for n in TILES], engine, encoder)
+    classifier = fit_survey_classifier(features, classes, len(labelset))
+    for name, image in zip(TILES, images, strict=True):
+        expected = propagate(image, points[name], config, survey_classifier=classifier).mask
+        assert np.array_equal(read_index_mask(out / name), expected)
+
+
 def write_mask(path: Path, values: list[list[int]]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(np.array(values, np.uint8)).save(path)

@@ -73,6 +73,15 @@ def _register_propagate(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--batch", type=int, default=4, help="images per engine call")
     parser.add_argument("--weights", type=Path, help="local encoder state dict (default: random)")
     parser.add_argument("--seed", type=int, default=0, help="engine seed")
+    parser.add_argument(
+        "--density", choices=("auto", "fixed"), default="auto",
+        help="auto: the conflict weight follows the points per image (default); fixed: never",
+    )  # fmt: skip
+    parser.add_argument(
+        "--unlabelled-rule", choices=("similarity", "features", "survey"), default="similarity",
+        help="how superpixels without points pick a class; 'survey' first fits a classifier on "
+        "every point of every image given",
+    )  # fmt: skip
     parser.add_argument("--overwrite", action="store_true", help="replace existing masks")
     parser.add_argument(
         "--color-out", type=Path, help="also write colour masks and overlays to this folder"
@@ -180,7 +189,10 @@ def propagation_config(args: argparse.Namespace) -> PropagationConfig:
     """The engine settings the flags ask for, on top of the paper's defaults."""
     from plas.config import EngineConfig, PropagationConfig
 
-    engine = EngineConfig(max_side=args.max_side, weights=args.weights, seed=args.seed)
+    engine = EngineConfig(
+        max_side=args.max_side, weights=args.weights, seed=args.seed, density=args.density,
+        unlabelled_rule=args.unlabelled_rule,
+    )  # fmt: skip
     return PropagationConfig(engine=engine, ensemble=not args.single)
 
 
@@ -207,8 +219,6 @@ def match_images(
 
 
 def run_propagate(args: argparse.Namespace) -> int:
-    from plas.report.overlay import palette_for
-
     if args.batch < 1:
         return _fail("--batch must be at least 1")
     try:
@@ -231,7 +241,7 @@ def run_propagate(args: argparse.Namespace) -> int:
         except Exception as error:  # noqa: BLE001 - torch.load raises many kinds of error
             return _fail(f"cannot build the encoder from {args.weights or 'random init'}: {error}")
         written = _propagate_in_batches(
-            args, todo, matched, by_image, config, device, encoder, palette_for(labelset), problems
+            args, todo, matched, by_image, config, device, encoder, labelset, problems
         )
     print(
         f"{written} masks written to {args.out}, {skipped} existing skipped, "
@@ -308,16 +318,22 @@ def _propagate_in_batches(
     config: PropagationConfig,
     device: str,
     encoder: torch.nn.Module,
-    palette: np.ndarray,
+    labelset: LabelSet,
     problems: list[Rejection],
 ) -> int:
     """Propagate ``todo`` in batches of ``--batch`` with a progress bar; returns masks written."""
     from tqdm import tqdm
 
-    from plas.stage_one import ImageJob, PngFolder, propagate_jobs
+    from plas.report.overlay import palette_for
+    from plas.stage_one import ImageJob, PngFolder, fit_jobs_classifier, propagate_jobs
 
     jobs = [ImageJob(name, name, str(matched[name]), by_image[name]) for name in todo]
+    palette = palette_for(labelset)
     sink = PngFolder(args.out, args.overwrite, colour_out=args.color_out, palette=palette)
+    classifier = None
+    if config.engine.unlabelled_rule == "survey":
+        print(f"fitting the survey classifier on the points of {len(jobs)} images", file=sys.stderr)
+        classifier = fit_jobs_classifier(jobs, config, len(labelset), encoder=encoder, device=device)
     with tqdm(total=len(jobs), unit="image", desc="propagate") as progress:
 
         def on_outcome(outcome) -> None:
@@ -328,7 +344,7 @@ def _propagate_in_batches(
 
         outcomes = propagate_jobs(
             jobs, config, sink, encoder=encoder, device=device, batch_size=args.batch,
-            on_outcome=on_outcome,
+            on_outcome=on_outcome, survey_classifier=classifier,
         )  # fmt: skip
     return sum(o.status == "computed" for o in outcomes)
 
