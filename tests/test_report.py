@@ -6,7 +6,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from plas.config import EngineConfig
+from plas.engine.features import build_encoder, pixel_features
 from plas.labels.labelset import LabelSet
+from plas.labels.masks import points_at, sample_points
 from plas.labels.points import Points
 from plas.report.cover import image_cover, survey_cover, wilson_interval, write_cover
 from plas.report.figures import plot_disagreement
@@ -68,35 +71,54 @@ def test_agreement_fraction_and_disagreement() -> None:
     assert table.loc[0, "unlabelled_fraction"] == pytest.approx(1 / 8)
 
 
-def test_suggestions_go_where_members_disagree_and_never_near_a_point() -> None:
-    height, width = 60, 80
-    agreement = np.full((height, width), 3, np.uint8)
-    agreement[10:30, 50:75] = 1  # a disagreement patch
-    existing = Points(rows=np.array([20, 45, 5]), cols=np.array([60, 20, 5]), classes=np.array([0, 1, 2]))
-    rows, cols = suggest_points(agreement, 3, existing, 8, min_distance=9.0)
+def _reef_with_a_small_patch() -> tuple[np.ndarray, np.ndarray]:
+    """A textured blue-green image, 90x120, with one small orange patch (rows 8-19, cols 96-107),
+    and its encoder features [C, H, W] from the engine's random-init encoder."""
+    rng = np.random.default_rng(0)
+    image = np.clip(rng.normal((40, 110, 120), 12, (90, 120, 3)), 0, 255).astype(np.uint8)
+    image[8:20, 96:108] = (230, 140, 40)
+    config = EngineConfig()
+    return image, pixel_features(image, build_encoder(config), config, "cpu").numpy()
+
+
+def test_suggestions_find_a_small_region_that_random_points_miss() -> None:
+    image, features = _reef_with_a_small_patch()
+    patch = np.zeros(image.shape[:2], bool)
+    patch[8:20, 96:108] = True
+    existing = sample_points(np.where(patch, 255, 0).astype(np.uint8), 10, seed=3)
+    random_extra = sample_points(np.zeros(patch.shape, np.uint8), 6, seed=4)
+    assert not patch[random_extra.rows, random_extra.cols].any()  # 1.3 % of the image: chance misses it
+    rows, cols = suggest_points(features, existing, 6)
+    assert len(rows) == 6
+    assert patch[rows, cols].any()
+
+
+def test_suggestions_keep_away_from_points_and_are_deterministic() -> None:
+    _, features = _reef_with_a_small_patch()
+    existing = Points(rows=np.array([20, 45, 5, 80]), cols=np.array([60, 20, 5, 110]), classes=np.zeros(4))
+    rows, cols = suggest_points(features, existing, 8, min_distance=12.0)
     assert len(rows) == 8
     all_rows = np.concatenate([existing.rows, rows])
     all_cols = np.concatenate([existing.cols, cols])
     gaps = np.hypot(all_rows[:, None] - all_rows[None], all_cols[:, None] - all_cols[None])
     np.fill_diagonal(gaps, np.inf)
-    assert gaps.min() >= 9.0  # away from existing points and from each other
-    assert agreement[rows[0], cols[0]] == 1  # the best one lies in the disagreement patch
-    again = suggest_points(agreement, 3, existing, 8, min_distance=9.0)
-    assert np.array_equal(again[0], rows) and np.array_equal(again[1], cols)  # deterministic
+    assert gaps.min() >= 12.0  # away from existing points and from each other
+    again = suggest_points(features, existing, 8, min_distance=12.0)
+    assert np.array_equal(again[0], rows) and np.array_equal(again[1], cols)
+    other_seed = suggest_points(features, existing, 8, min_distance=12.0, seed=1)
+    assert len(other_seed[0]) == 8
+    crowded = suggest_points(features, existing, 50, min_distance=40.0)
+    assert 0 < len(crowded[0]) < 50  # no room left 40 px from every point
+    assert default_min_distance((100, 100), 0, 4) == pytest.approx(25.0)
     frame = suggestions_frame("img.jpg", rows, cols)
     assert list(frame.columns) == ["image", "row", "column", "label_code"]
 
 
-def test_suggestions_use_feature_distance_and_stop_when_the_image_is_full() -> None:
-    agreement = np.full((40, 40), 3, np.uint8)
-    features = np.zeros((2, 40, 40), np.float32)
-    features[0, :, 30:] = 5.0  # a region unlike the labelled point's feature
-    existing = Points(rows=np.array([20]), cols=np.array([5]), classes=np.array([0]))
-    rows, cols = suggest_points(agreement, 3, existing, 1, features=features, min_distance=4.0)
-    assert cols[0] >= 30
-    crowded = suggest_points(agreement, 3, existing, 50, min_distance=30.0)
-    assert 0 < len(crowded[0]) < 50
-    assert default_min_distance((100, 100), 0, 4) == pytest.approx(25.0)
+def test_points_at_labels_from_the_mask_and_drops_ignore() -> None:
+    mask = np.array([[0, 1, 255], [2, 255, 1]], np.uint8)
+    points = points_at(mask, np.array([0, 0, 1, 1]), np.array([1, 2, 0, 1]))
+    assert points.rows.tolist() == [0, 1] and points.cols.tolist() == [1, 0]
+    assert points.classes.tolist() == [1, 2]
 
 
 def test_disagreement_figure_is_written(tmp_path) -> None:

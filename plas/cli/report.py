@@ -212,11 +212,12 @@ def _cover_catalog(args: argparse.Namespace) -> int:
 def _register_suggest(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "suggest-points",
-        help="propose the next pixels to label, where the ensemble disagrees",
-        description="Run the PLAS ensemble on each image that has points, and propose --n pixels "
-        "per image where the members disagree and the features are far from every labelled "
-        "point, away from existing points; writes a CoralNet CSV (Name, Row, Column, empty "
-        "Label), the per-image agreement table and, with --figures, disagreement maps.",
+        help="propose the next pixels to label, where no labelled point is alike",
+        description="Propose --n pixels per image that has points: the medoids of the regions "
+        "(k-means in the engine's position + feature space, existing points as fixed centres) "
+        "that no labelled point represents, away from existing points. Writes a CoralNet CSV "
+        "(Name, Row, Column, empty Label), the PLAS ensemble's per-image agreement table and, "
+        "with --figures, disagreement maps.",
     )
     parser.add_argument("--images", type=Path, required=True, help="an image file or a folder of images")
     parser.add_argument("--points", type=Path, required=True, help="CoralNet point CSV of current labels")
@@ -271,7 +272,8 @@ def _suggest(args: argparse.Namespace) -> int:
         result = plas.propagate(image, points[path.name], config, device=args.device, encoder=encoder)
         features = pixel_features(image, encoder, config.engine, args.device).cpu()
         rows, cols = suggest_points(
-            result.agreement, members, points[path.name], args.n, features=features,
+            features, points[path.name], args.n, num_superpixels=config.engine.num_superpixels,
+            sigma_xy=config.single.sigma_xy, sigma_feature=config.single.sigma_feature,
             min_distance=args.min_distance,
         )
         suggestions.append(suggestions_frame(path.name, rows, cols))

@@ -112,6 +112,15 @@ def sample_points(mask: np.ndarray, n: int, seed: int, ignore: int = IGNORE) -> 
     return Points(rows=rows, cols=cols, classes=mask.ravel()[candidates])
 
 
+def points_at(mask: np.ndarray, rows: np.ndarray, cols: np.ndarray, ignore: int = IGNORE) -> Points:
+    """The mask's labels at the given pixels, as an annotator would give them: pixels that are
+    ``ignore`` are dropped (no one can label them), the rest keep their order."""
+    rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
+    classes = np.asarray(mask)[rows, cols]
+    keep = classes != ignore
+    return Points(rows=rows[keep], cols=cols[keep], classes=classes[keep])
+
+
 def colour_mask(mask: np.ndarray, colours: LabelSet | Sequence[Colour]) -> np.ndarray:
     """``uint8 [H, W, 3]`` display colours of an index mask; 255 and unknown indices are black."""
     if isinstance(colours, LabelSet):

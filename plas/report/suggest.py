@@ -1,10 +1,19 @@
-"""Where to label next: pixels where the ensemble disagrees most and no point is near.
+"""Where to label next: representatives of what no labelled point covers yet.
 
-The 2024 follow-up's idea: feature uncertainty plus spatial spread. A pixel's score is the local
-ensemble disagreement plus, when features are given, how far its feature is from the nearest
-labelled point's feature (normalised to [0, 1]); pixels within ``min_distance`` of an existing or
-already chosen point are never proposed, and among the rest a greedy pick prefers high score and
-large distance to every point, so suggestions spread over the image.
+The engine gives an unlabelled region the class of a similar labelled one, so a region like no
+labelled point (a rare class, a distant patch of substrate) is what it gets wrong, and a point
+there helps most; another point beside one that exists adds little. Suggestions therefore cover
+the image in the engine's own joint space: position in superpixel-grid units over ``sigma_xy``
+and encoder features over ``sigma_feature`` (scaled by ``feature_weight``), as in
+:mod:`plas.engine.propagate`. Pixels on a regular lattice are clustered by k-means in which the
+existing points are fixed centres and ``n`` new centres move (seeded k-means++ start); each new
+centre's cluster is a region that no existing point represents, and its suggestion is the
+cluster's medoid: the lattice pixel nearest the cluster mean, at least ``min_distance`` pixels
+from every point. Larger clusters come first.
+
+Measured by bench/suggest_points.py (EilatMixx, photo-level cross-validation); the disagreement
+score this replaces (ensemble disagreement + feature distance + spread) clustered its picks along
+boundaries inside labelled regions and did worse than random points.
 """
 
 from __future__ import annotations
@@ -12,10 +21,14 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import torch
-from scipy.ndimage import distance_transform_edt, uniform_filter
 
+from plas.config import MemberConfig
+from plas.engine.grid import Grid, grid_for
 from plas.labels.points import Points
-from plas.report.uncertainty import disagreement
+
+DEFAULT_MEMBER = MemberConfig()
+LATTICE_PIXELS = 4000  # pixels clustered per image: enough for 50+ regions, fast on a CPU
+KMEANS_ITERATIONS = 15
 
 
 def default_min_distance(shape: tuple[int, int], existing: int, wanted: int) -> float:
@@ -23,61 +36,122 @@ def default_min_distance(shape: tuple[int, int], existing: int, wanted: int) -> 
     return 0.5 * float(np.sqrt(shape[0] * shape[1] / max(existing + wanted, 1)))
 
 
-def feature_uncertainty(features: torch.Tensor | np.ndarray, points: Points) -> np.ndarray:
-    """Distance of each pixel's feature [C, H, W] to the nearest point's feature, scaled to
-    [0, 1] by its maximum: float32 [H, W]; all ones when there is no point."""
-    features = torch.as_tensor(features).float()
+def lattice(shape: tuple[int, int], count: int = LATTICE_PIXELS) -> tuple[np.ndarray, np.ndarray, int]:
+    """Rows and columns (int64 [N], row-major) of about ``count`` pixels on a square lattice,
+    and its step in pixels."""
+    height, width = shape
+    step = max(1, int(np.ceil(np.sqrt(height * width / count))))
+    rows, cols = np.mgrid[step // 2 : height : step, step // 2 : width : step]
+    return rows.ravel().astype(np.int64), cols.ravel().astype(np.int64), step
+
+
+def window_means(features: torch.Tensor, rows: np.ndarray, cols: np.ndarray, size: int) -> torch.Tensor:
+    """Mean feature [N, C] of the ``size`` x ``size`` window around each pixel (clipped at the
+    border), from [C, H, W]: clusters then follow regions rather than pixel noise."""
     channels, height, width = features.shape
-    if len(points) == 0:
-        return np.ones((height, width), np.float32)
-    pixels = features.reshape(channels, -1).T  # [N, C]
-    anchors = features[:, torch.as_tensor(points.rows), torch.as_tensor(points.cols)].T  # [P, C]
-    nearest = torch.cat([torch.cdist(chunk, anchors).min(dim=1).values for chunk in pixels.split(65536)])
-    nearest = nearest.reshape(height, width).numpy()
-    top = float(nearest.max())
-    return (nearest / top if top > 0 else nearest).astype(np.float32)
+    integral = torch.zeros(channels, height + 1, width + 1, dtype=torch.float64)
+    integral[:, 1:, 1:] = features.double().cumsum(1).cumsum(2)
+    top = torch.as_tensor(np.clip(rows - size // 2, 0, height))
+    bottom = torch.as_tensor(np.clip(rows - size // 2 + size, 0, height))
+    left = torch.as_tensor(np.clip(cols - size // 2, 0, width))
+    right = torch.as_tensor(np.clip(cols - size // 2 + size, 0, width))
+    sums = integral[:, bottom, right] - integral[:, top, right] - integral[:, bottom, left] + integral[:, top, left]
+    return (sums / ((bottom - top) * (right - left))).T.float()
+
+
+def joint_space(
+    rows: np.ndarray,
+    cols: np.ndarray,
+    features: torch.Tensor,
+    grid: Grid,
+    sigma_xy: float,
+    sigma_feature: float,
+    feature_weight: float,
+) -> torch.Tensor:
+    """[x, y] / sigma_xy and feature_weight * T / sigma_feature of pixels with features [N, C]:
+    [N, 2 + C], x and y in superpixel-grid units as in the engine."""
+    xy = torch.stack((torch.as_tensor(cols) * grid.x_scale, torch.as_tensor(rows) * grid.y_scale), dim=1)
+    return torch.cat((xy.float() / sigma_xy, features * (feature_weight / sigma_feature)), dim=1)
+
+
+def _kmeans_new_centres(
+    samples: torch.Tensor, fixed: torch.Tensor, n: int, seed: int
+) -> torch.Tensor:
+    """Cluster index of every sample ([N], int64; < len(fixed) means an existing point's cluster)
+    after k-means with ``fixed`` [P, D] centres held still and ``n`` new ones moving."""
+    generator = torch.Generator().manual_seed(seed)
+    nearest = (
+        torch.cdist(samples, fixed).min(dim=1).values ** 2
+        if len(fixed)
+        else torch.ones(len(samples))
+    )  # [N] squared distance to the nearest centre so far
+    new = []
+    for _ in range(n):
+        if float(nearest.sum()) <= 0:
+            break
+        pick = int(torch.multinomial(nearest, 1, generator=generator))
+        new.append(samples[pick])
+        nearest = torch.minimum(nearest, ((samples - samples[pick]) ** 2).sum(dim=1))
+    centres = torch.cat((fixed, torch.stack(new))) if new else fixed
+    assigned = torch.cdist(samples, centres).argmin(dim=1)
+    for _ in range(KMEANS_ITERATIONS):
+        for j in range(len(fixed), len(centres)):
+            members = assigned == j
+            if members.any():
+                centres[j] = samples[members].mean(dim=0)
+        update = torch.cdist(samples, centres).argmin(dim=1)
+        if torch.equal(update, assigned):
+            break
+        assigned = update
+    return assigned
 
 
 def suggest_points(
-    agreement: np.ndarray,
-    num_members: int,
+    features: torch.Tensor | np.ndarray,
     existing: Points,
     n: int,
     *,
-    features: torch.Tensor | np.ndarray | None = None,
+    num_superpixels: int = 100,
+    sigma_xy: float = DEFAULT_MEMBER.sigma_xy,
+    sigma_feature: float = DEFAULT_MEMBER.sigma_feature,
+    feature_weight: float = 1.0,
     min_distance: float | None = None,
-    feature_weight: float = 0.5,
-    spread_weight: float = 0.5,
+    seed: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Rows and columns (int64 [<= n]) of up to ``n`` pixels to label next, best first.
 
-    Fewer than ``n`` come back when the image has no room left ``min_distance`` away from every
-    point. Deterministic: ties go to the first pixel in row-major order.
+    ``features``: the image's encoder features T, [C, H, W] (plas.engine.features.pixel_features);
+    ``num_superpixels`` and the sigmas: the engine's, which fix the units of the joint space.
+    Fewer than ``n`` come back when no cluster has a pixel ``min_distance`` away from every
+    point. Deterministic for a given ``seed``.
     """
-    height, width = agreement.shape
+    features = torch.as_tensor(features).float()
+    _, height, width = features.shape
     radius = default_min_distance((height, width), len(existing), n) if min_distance is None else min_distance
-    window = max(1, int(round(radius)))
-    score = uniform_filter(disagreement(agreement, num_members), size=window, mode="nearest")  # [H, W]
-    if features is not None:
-        score = score + feature_weight * feature_uncertainty(features, existing)
-    spacing = default_min_distance((height, width), len(existing), n) * 2
-    taken = np.zeros((height, width), bool)
-    taken[existing.rows, existing.cols] = True
-    distance = (
-        distance_transform_edt(~taken) if taken.any() else np.full((height, width), np.inf)
-    )  # [H, W] to the nearest point so far
-    rows_grid, cols_grid = np.mgrid[:height, :width]
+    rows, cols, step = lattice((height, width))
+    embed = dict(grid=grid_for(height, width, num_superpixels), sigma_xy=sigma_xy,
+                 sigma_feature=sigma_feature, feature_weight=feature_weight)  # fmt: skip
+    samples = joint_space(rows, cols, window_means(features, rows, cols, step), **embed)  # [N, D]
+    point_rows, point_cols = existing.rows.astype(np.int64), existing.cols.astype(np.int64)
+    fixed = joint_space(point_rows, point_cols, window_means(features, point_rows, point_cols, step), **embed)
+    assigned = _kmeans_new_centres(samples, fixed, n, seed).numpy()
+    taken_rows, taken_cols = list(existing.rows), list(existing.cols)
     chosen_rows, chosen_cols = [], []
-    for _ in range(n):
-        allowed = distance >= max(radius, 1e-9)
-        if not allowed.any():
-            break
-        spread = np.minimum(distance, spacing) / spacing
-        ranked = np.where(allowed, score + spread_weight * spread, -np.inf)
-        row, col = np.unravel_index(int(np.argmax(ranked)), ranked.shape)
-        chosen_rows.append(row)
-        chosen_cols.append(col)
-        distance = np.minimum(distance, np.hypot(rows_grid - row, cols_grid - col))
+    clusters = np.arange(len(existing), int(assigned.max(initial=-1)) + 1)
+    sizes = np.bincount(assigned, minlength=clusters.max(initial=0) + 1)[clusters]
+    for cluster in clusters[np.argsort(-sizes, kind="stable")]:
+        members = np.flatnonzero(assigned == cluster)
+        if members.size == 0:
+            continue
+        spread = ((samples[members] - samples[members].mean(dim=0)) ** 2).sum(dim=1).numpy()
+        for member in members[np.argsort(spread, kind="stable")]:
+            row, col = rows[member], cols[member]
+            if not taken_rows or np.hypot(np.subtract(taken_rows, row), np.subtract(taken_cols, col)).min() >= radius:
+                chosen_rows.append(row)
+                chosen_cols.append(col)
+                taken_rows.append(row)
+                taken_cols.append(col)
+                break
     return np.array(chosen_rows, np.int64), np.array(chosen_cols, np.int64)
 
 

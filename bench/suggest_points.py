@@ -1,0 +1,214 @@
+"""Point suggestions vs random points on the EilatMixx tiles, printed as one table.
+
+From ``--points`` random points per tile (plas.labels.masks.sample_points, seeds from
+plas.report.benchmark.point_seed, ``--draws`` draws), ``--added`` more points are placed either at
+random (``--extra-draws`` draws per initial draw) or by plas.report.suggest.suggest_points; a
+suggested point takes its class from the dense mask, as an annotator would, and one on an ignore
+pixel is dropped. Every point set is propagated by the PLAS ensemble and scored by one confusion
+matrix pooled over the tiles (plas.metrics); mIoU is given as the mean over draws with its std
+and min-max.
+
+The suggestion's ``feature_weight`` is chosen by photo-level cross-validation: the source photos
+(first 10 characters of a tile's name) go round-robin into ``--folds`` folds; for each fold the
+weight with the best mean mIoU on the other folds' tiles is used on its tiles, and the row
+"suggested, cross-validated" pools those held-out tiles. Rows per weight show every candidate on
+all tiles (in-sample, for reading only). s/image is the wall time to choose the added points:
+encoder features and clustering for suggestions, sampling for random points.
+
+Each tile is encoded once: the encoder remembers its output for the last input, so the draws and
+methods of one tile share it (the masks are identical to encoding every time).
+
+    python bench/suggest_points.py                         # 47 tiles, 690x460, 5 draws
+    python bench/suggest_points.py --max-side 345 --limit 8 --draws 2   # quick look
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from plas import propagate
+from plas.catalog import SourcePhotoRule
+from plas.cli.engine import list_images
+from plas.config import PropagationConfig
+from plas.engine.features import build_encoder, inference_encoder, pixel_features
+from plas.images import read_image
+from plas.labels.labelset import read_labelset
+from plas.labels.masks import points_at, read_index_mask, sample_points
+from plas.metrics import confusion_matrix, scores
+from plas.report.benchmark import downscale_pair, point_seed
+from plas.report.suggest import suggest_points
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+PHOTO = SourcePhotoRule(prefix=10)
+
+
+class LastInputEncoder(nn.Module):
+    """The engine's fast encoder, returning its last output again when given the same input."""
+
+    def __init__(self, encoder: nn.Module, precision: str, device: torch.device) -> None:
+        super().__init__()
+        self.fast = inference_encoder(encoder, precision, device)
+        self.last_input: torch.Tensor | None = None
+        self.last_output: torch.Tensor | None = None
+
+    def forward(self, xylab: torch.Tensor) -> torch.Tensor:
+        if self.last_input is None or self.last_input.shape != xylab.shape or not torch.equal(self.last_input, xylab):
+            self.last_input, self.last_output = xylab.clone(), self.fast(xylab)
+        return self.last_output
+
+
+@dataclass(frozen=True)
+class Tile:
+    index: int  # position among all tiles: fixes the point seeds whatever --limit is
+    name: str
+    image: np.ndarray  # uint8 [H, W, 3]
+    mask: np.ndarray  # uint8 [H, W], 255 = ignore
+
+
+def load_tiles(eilat: Path, max_side: int, limit: int | None) -> list[Tile]:
+    names = list(list_images(eilat / "images"))[:limit]
+    tiles = []
+    for index, name in enumerate(names):
+        image, mask = downscale_pair(
+            read_image(eilat / "images" / name), read_index_mask(eilat / "labels" / name), max_side
+        )
+        tiles.append(Tile(index, name, image, mask))
+    return tiles
+
+
+def evaluate(tiles: list[Tile], args: argparse.Namespace, num_classes: int):
+    """Per-tile confusion matrices by (method, draw key), and selection seconds by method."""
+    config = PropagationConfig()
+    device = torch.device(args.device)
+    encoder = LastInputEncoder(build_encoder(config.engine, device), config.engine.precision, device)
+    member = config.single
+    matrices: dict[tuple, np.ndarray] = defaultdict(lambda: np.zeros((len(tiles), num_classes, num_classes + 1), np.int64))
+    seconds: dict[str, float] = defaultdict(float)
+    dropped = defaultdict(int)
+
+    def score(key: tuple, position: int, tile: Tile, rows: np.ndarray, cols: np.ndarray) -> None:
+        result = propagate(tile.image, points_at(tile.mask, rows, cols), config, device=device, encoder=encoder)
+        matrices[key][position] += confusion_matrix(result.mask, tile.mask, num_classes)
+
+    for position, tile in enumerate(tiles):
+        began = time.perf_counter()
+        features = pixel_features(tile.image, encoder, config.engine, device).cpu()
+        feature_seconds = time.perf_counter() - began
+        for draw in range(args.draws):
+            began = time.perf_counter()
+            initial = sample_points(tile.mask, args.points, seed=point_seed(draw, tile.index, args.points))
+            seconds["random"] += time.perf_counter() - began
+            score(("random", draw), position, tile, initial.rows, initial.cols)
+            for extra in range(args.extra_draws):
+                began = time.perf_counter()
+                seed = point_seed(1000 * (extra + 1) + draw, tile.index, args.added)
+                more = sample_points(tile.mask, args.added, seed=seed)
+                seconds["random+random"] += time.perf_counter() - began
+                score(("random+random", draw, extra), position, tile,
+                      np.concatenate((initial.rows, more.rows)), np.concatenate((initial.cols, more.cols)))  # fmt: skip
+            for weight in args.feature_weights:
+                began = time.perf_counter()
+                rows, cols = suggest_points(
+                    features, initial, args.added, num_superpixels=config.engine.num_superpixels,
+                    sigma_xy=member.sigma_xy, sigma_feature=member.sigma_feature, feature_weight=weight,
+                )  # fmt: skip
+                seconds[f"suggested w={weight}"] += time.perf_counter() - began + feature_seconds
+                dropped[weight] += int((tile.mask[rows, cols] == 255).sum()) + args.added - len(rows)
+                score(("suggested", weight, draw), position, tile,
+                      np.concatenate((initial.rows, rows)), np.concatenate((initial.cols, cols)))  # fmt: skip
+        print(f"  {tile.name}: done ({position + 1}/{len(tiles)})", file=sys.stderr, flush=True)
+    return matrices, seconds, dropped
+
+
+def miou(matrix: np.ndarray) -> float:
+    return 100 * scores(matrix).miou
+
+
+def cross_validated(matrices, tiles: list[Tile], args: argparse.Namespace) -> tuple[list[float], list[str]]:
+    """Held-out mIoU per draw, each fold's tiles suggested with the weight its other folds chose."""
+    photos = sorted({PHOTO.key(tile.name) for tile in tiles})
+    fold_of_photo = {photo: i % args.folds for i, photo in enumerate(photos)}
+    fold = np.array([fold_of_photo[PHOTO.key(tile.name)] for tile in tiles])
+    held_out = [np.zeros_like(matrices[("suggested", args.feature_weights[0], draw)][0]) for draw in range(args.draws)]
+    chosen = []
+    for k in range(args.folds):
+        train = fold != k
+        weight = max(
+            args.feature_weights,
+            key=lambda w: np.mean([miou(matrices[("suggested", w, d)][train].sum(0)) for d in range(args.draws)]),
+        )
+        chosen.append(f"fold {k}: w={weight}")
+        for draw in range(args.draws):
+            held_out[draw] += matrices[("suggested", weight, draw)][~train].sum(0)
+    return [miou(m) for m in held_out], chosen
+
+
+def row(method: str, images: int, values: list[float], seconds: float) -> str:
+    spread = f"{np.std(values):.1f} ({min(values):.1f}-{max(values):.1f})"
+    return f"| {method} | {images} | {len(values)} | {seconds:.3f} | {np.mean(values):.1f} | {spread} |"
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--max-side", type=int, default=690, help="longest side (690 = 690x460, half resolution)")
+    parser.add_argument("--limit", type=int, help="use only the first N tiles")
+    parser.add_argument("--draws", type=int, default=5, help="draws of the initial random points")
+    parser.add_argument("--extra-draws", type=int, default=2, help="draws of the added random points per draw")
+    parser.add_argument("--points", type=int, default=25, help="initial random points per tile")
+    parser.add_argument("--added", type=int, default=25, help="points added per tile")
+    parser.add_argument("--feature-weights", type=lambda s: [float(v) for v in s.split(",")],
+                        default=[0.0, 1.0, 2.0], help="candidate feature weights, comma-separated")
+    parser.add_argument("--folds", type=int, default=4, help="photo-level cross-validation folds")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--data", type=Path, help="EilatMixx folder (default: ../shared/data/eilatmixx)")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    shared = Path(os.environ.get("PLAS_SHARED_DATA", REPO_ROOT.parent / "shared" / "data"))
+    eilat = args.data or shared / "eilatmixx"
+    if not (eilat / "images").is_dir():
+        print(f"EilatMixx not found at {eilat} (set PLAS_SHARED_DATA or --data)", file=sys.stderr)
+        return 2
+    labelset = read_labelset(eilat / "legend.txt", "index_names")
+    tiles = load_tiles(eilat, args.max_side, args.limit)
+    matrices, seconds, dropped = evaluate(tiles, args, len(labelset))
+    per_image = len(tiles) * args.draws
+    random_only = [miou(matrices[("random", d)].sum(0)) for d in range(args.draws)]
+    random_more = [miou(matrices[("random+random", d, e)].sum(0)) for d in range(args.draws) for e in range(args.extra_draws)]
+    held_out, chosen = cross_validated(matrices, tiles, args)
+    height, width = tiles[0].mask.shape
+    print(f"EilatMixx {width}x{height}, {len(tiles)} tiles, {args.points} random points + {args.added} added, "
+          f"{args.draws} draws ({args.extra_draws} of the added random points each), PLAS ensemble")  # fmt: skip
+    print("| method | images | draws | s/image | mIoU | spread: std (min-max) |")
+    print("|---|---|---|---|---|---|")
+    print(row(f"{args.points} random", len(tiles), random_only, seconds["random"] / per_image))
+    print(row(f"{args.points} random + {args.added} random", len(tiles), random_more,
+              seconds["random+random"] / (per_image * args.extra_draws)))  # fmt: skip
+    for weight in args.feature_weights:
+        values = [miou(matrices[("suggested", weight, d)].sum(0)) for d in range(args.draws)]
+        print(row(f"{args.points} random + {args.added} suggested, w={weight} (in-sample)", len(tiles), values,
+                  seconds[f"suggested w={weight}"] / per_image))  # fmt: skip
+    mean_seconds = np.mean([seconds[f"suggested w={w}"] for w in args.feature_weights]) / per_image
+    print(row(f"{args.points} random + {args.added} suggested, cross-validated", len(tiles), held_out, mean_seconds))
+    gains = [held_out[d] - np.mean(random_more[d * args.extra_draws : (d + 1) * args.extra_draws]) for d in range(args.draws)]
+    print(f"\ncross-validated suggested - random, paired by initial draw: {np.mean(gains):+.1f} "
+          f"(min {min(gains):+.1f}, max {max(gains):+.1f}); chosen: {', '.join(chosen)}")  # fmt: skip
+    print("suggestions dropped (ignore pixel or no room), per tile and draw: "
+          + ", ".join(f"w={w}: {dropped[w] / per_image:.2f}" for w in args.feature_weights))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
