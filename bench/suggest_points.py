@@ -167,7 +167,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--points", type=int, default=25, help="initial random points per tile")
     parser.add_argument("--added", type=int, default=25, help="points added per tile")
     parser.add_argument("--feature-weights", type=lambda s: [float(v) for v in s.split(",")],
-                        default=[0.0, 1.0, 2.0], help="candidate feature weights, comma-separated")
+                        default=[1.5, 3.0, 6.0], help="candidate feature weights, comma-separated")
     parser.add_argument("--folds", type=int, default=4, help="photo-level cross-validation folds")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--data", type=Path, help="EilatMixx folder (default: ../shared/data/eilatmixx)")

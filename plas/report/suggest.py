@@ -46,17 +46,13 @@ def lattice(shape: tuple[int, int], count: int = LATTICE_PIXELS) -> tuple[np.nda
 
 
 def window_means(features: torch.Tensor, rows: np.ndarray, cols: np.ndarray, size: int) -> torch.Tensor:
-    """Mean feature [N, C] of the ``size`` x ``size`` window around each pixel (clipped at the
-    border), from [C, H, W]: clusters then follow regions rather than pixel noise."""
-    channels, height, width = features.shape
-    integral = torch.zeros(channels, height + 1, width + 1, dtype=torch.float64)
-    integral[:, 1:, 1:] = features.double().cumsum(1).cumsum(2)
-    top = torch.as_tensor(np.clip(rows - size // 2, 0, height))
-    bottom = torch.as_tensor(np.clip(rows - size // 2 + size, 0, height))
-    left = torch.as_tensor(np.clip(cols - size // 2, 0, width))
-    right = torch.as_tensor(np.clip(cols - size // 2 + size, 0, width))
-    sums = integral[:, bottom, right] - integral[:, top, right] - integral[:, bottom, left] + integral[:, top, left]
-    return (sums / ((bottom - top) * (right - left))).T.float()
+    """Mean feature [N, C] of the ``size`` x ``size`` window around each pixel (shifted inside
+    the image at its border), from [C, H, W]: clusters then follow regions, not pixel noise."""
+    _, height, width = features.shape
+    tops, lefts = np.clip(rows - size // 2, 0, height - 1), np.clip(cols - size // 2, 0, width - 1)
+    return torch.stack(
+        [features[:, top : top + size, left : left + size].mean(dim=(1, 2)) for top, left in zip(tops, lefts)]
+    ) if len(rows) else features.new_zeros(0, features.shape[0])  # fmt: skip
 
 
 def joint_space(
@@ -114,7 +110,7 @@ def suggest_points(
     num_superpixels: int = 100,
     sigma_xy: float = DEFAULT_MEMBER.sigma_xy,
     sigma_feature: float = DEFAULT_MEMBER.sigma_feature,
-    feature_weight: float = 1.0,
+    feature_weight: float = 3.0,
     min_distance: float | None = None,
     seed: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
