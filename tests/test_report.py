@@ -107,6 +107,7 @@ def test_suggestions_keep_away_from_points_and_are_deterministic() -> None:
     assert np.array_equal(again[0], rows) and np.array_equal(again[1], cols)
     other_seed = suggest_points(features, existing, 8, min_distance=12.0, seed=1)
     assert len(other_seed[0]) == 8
+    assert len(suggest_points(features, Points.empty(), 3)[0]) == 3  # an image with no points yet
     crowded = suggest_points(features, existing, 50, min_distance=40.0)
     assert 0 < len(crowded[0]) < 50  # no room left 40 px from every point
     assert default_min_distance((100, 100), 0, 4) == pytest.approx(25.0)

@@ -133,12 +133,9 @@ def suggest_points(
     assigned = _kmeans_new_centres(samples, fixed, n, seed).numpy()
     taken_rows, taken_cols = list(existing.rows), list(existing.cols)
     chosen_rows, chosen_cols = [], []
-    clusters = np.arange(len(existing), int(assigned.max(initial=-1)) + 1)
-    sizes = np.bincount(assigned, minlength=clusters.max(initial=0) + 1)[clusters]
-    for cluster in clusters[np.argsort(-sizes, kind="stable")]:
+    sizes = np.bincount(assigned, minlength=len(existing) + n)[len(existing) :]  # new clusters
+    for cluster in len(existing) + np.argsort(-sizes, kind="stable")[: np.count_nonzero(sizes)]:
         members = np.flatnonzero(assigned == cluster)
-        if members.size == 0:
-            continue
         spread = ((samples[members] - samples[members].mean(dim=0)) ** 2).sum(dim=1).numpy()
         for member in members[np.argsort(spread, kind="stable")]:
             row, col = rows[member], cols[member]
