@@ -19,6 +19,22 @@ process time of the same, which stays readable when other jobs share the machine
 Each tile is encoded once: the encoder remembers its output for the last input, so the draws and
 methods of one tile share it (the masks are identical to encoding every time).
 
+Measured on the shared machine (2 cores, heavily shared, so the wall times are several times the
+CPU time; features 2.5 and clustering 0.2 CPU s/image), ``python bench/suggest_points.py``:
+
+    | method | images | draws | s/image | mIoU | spread: std (min-max) |
+    |---|---|---|---|---|---|
+    | 25 random | 47 | 5 | 0.001 | 43.5 | 1.0 (42.0-45.0) |
+    | 25 random + 25 random | 47 | 10 | 0.001 | 53.4 | 1.4 (50.5-55.7) |
+    | 25 random + 25 suggested, w=1.5 (in-sample) | 47 | 5 | 5.755 | 57.0 | 0.8 (55.5-58.1) |
+    | 25 random + 25 suggested, w=3.0 (in-sample) | 47 | 5 | 5.760 | 56.8 | 0.8 (55.3-57.2) |
+    | 25 random + 25 suggested, w=6.0 (in-sample) | 47 | 5 | 5.763 | 56.6 | 0.6 (55.7-57.4) |
+    | 25 random + 25 suggested, cross-validated | 47 | 5 | 5.759 | 55.8 | 0.9 (54.5-57.0) |
+
+    cross-validated suggested - random, paired by initial draw: +2.5 (min +0.6, max +3.7);
+    chosen: fold 0: w=6.0, fold 1: w=3.0, fold 2: w=1.5, fold 3: w=1.5
+    suggestions dropped (ignore pixel), per tile and draw: about 2.5 of 25
+
     python bench/suggest_points.py                         # 47 tiles, 690x460, 5 draws
     python bench/suggest_points.py --max-side 345 --limit 8 --draws 2 --folds 2  # quick look
 """

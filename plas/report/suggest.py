@@ -11,9 +11,13 @@ centre's cluster is a region that no existing point represents, and its suggesti
 cluster's medoid: the lattice pixel nearest the cluster mean, at least ``min_distance`` pixels
 from every point. Larger clusters come first.
 
-Measured by bench/suggest_points.py (EilatMixx, photo-level cross-validation); the disagreement
-score this replaces (ensemble disagreement + feature distance + spread) clustered its picks along
-boundaries inside labelled regions and did worse than random points.
+Measured by bench/suggest_points.py (47 EilatMixx tiles at 690x460, PLAS ensemble, 5 draws of 25
+random points): +25 suggested gave 55.8 mIoU (std 0.9) with ``feature_weight`` chosen by 4-fold
+photo-level cross-validation, +25 random 53.4 (std 1.4), +2.5 paired by draw (+0.6 to +3.7).
+Weights 1.5, 3 and 6 score within 0.4 of each other; position alone (weight 0) was no better than
+random in a smaller trial. The disagreement score this replaces (ensemble disagreement + feature
+distance + spread) clustered its picks along boundaries inside labelled regions and did worse
+than random points (53.5 vs 54.6-55.7 on other held-out tiles).
 """
 
 from __future__ import annotations
