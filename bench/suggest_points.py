@@ -33,7 +33,7 @@ CPU time; features 2.5 and clustering 0.2 CPU s/image), ``python bench/suggest_p
 
     cross-validated suggested - random, paired by initial draw: +2.5 (min +0.6, max +3.7);
     chosen: fold 0: w=6.0, fold 1: w=3.0, fold 2: w=1.5, fold 3: w=1.5
-    suggestions dropped (ignore pixel), per tile and draw: about 2.5 of 25
+    suggestions dropped (ignore pixel or no room), per tile and draw: about 2.5 of 25
 
     python bench/suggest_points.py                         # 47 tiles, 690x460, 5 draws
     python bench/suggest_points.py --max-side 345 --limit 8 --draws 2 --folds 2  # quick look
