@@ -27,10 +27,9 @@ import torch
 from PIL import Image
 
 from plas import propagate
-from plas.cli.engine import derive_image_seed, list_images
 from plas.config import EngineConfig, PropagationConfig
 from plas.engine.features import build_encoder
-from plas.images import read_image
+from plas.images import list_images, read_image
 from plas.labels.labelset import read_labelset
 from plas.labels.masks import read_index_mask, sample_points
 from plas.labels.points import Points
@@ -89,7 +88,7 @@ def load_tiles(eilat: Path, size: tuple[int, int], limit: int | None, n_points: 
             image = image.resize(size, Image.Resampling.BOX)
             mask = mask.resize(size, Image.Resampling.NEAREST)
         mask_array = np.asarray(mask)
-        points = sample_points(mask_array, n_points, seed=derive_image_seed(seed, name))
+        points = sample_points(mask_array, n_points, seed)
         tiles.append(Tile(name, np.asarray(image), mask_array, points))
     return tiles
 

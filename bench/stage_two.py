@@ -29,7 +29,6 @@ import argparse  # noqa: E402
 import logging  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-import zlib  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -88,7 +87,7 @@ def propagated_samples(
         batch = missing[start : start + 4]
         images = [load_image(s.image) for s in batch]
         points = [
-            sample_points(read_index_mask(s.mask), args.points, seed=zlib.crc32(s.name.encode()))
+            sample_points(read_index_mask(s.mask), args.points, args.seed)
             for s in batch
         ]
         started = time.perf_counter()

@@ -16,12 +16,12 @@ from prefect import flow, get_run_logger, task
 from prefect.cache_policies import CacheKeyFnPolicy
 from prefect.tasks import exponential_backoff
 
+from plas.cache_keys import cache_key
+from plas.catalog import load_catalog
 from plas_flows import runtime
 from plas_flows.evaluate import evaluate_task
 from plas_flows.params import TrainParams
 from plas_flows.retry import is_transient
-from plas.cache_keys import cache_key
-from plas.catalog import load_catalog
 
 
 def training_key(dataset_hash: str, config_json: str) -> str:
@@ -68,9 +68,9 @@ def train_task(catalog_path: str, out_dir: str, dataset_hash: str, config_json: 
 
 def model_dir(storage_root: str, dataset_hash: str, out: str | None) -> str:
     """Where checkpoints go: the given folder, else one per dataset under the storage root."""
-    from plas.cli.segment import default_model_dir
+    from plas.segment.card import model_dir
 
-    return out or str(default_model_dir(storage_root, "propagated", dataset_hash))
+    return out or str(model_dir(storage_root, "propagated", dataset_hash))
 
 
 @flow(name="train-segmenter", log_prints=True)

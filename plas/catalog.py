@@ -21,6 +21,7 @@ import yaml
 from pydantic import BeforeValidator, Field, ValidationError, field_validator, model_validator
 
 from plas.config import PropagationConfig, Strict, TrainConfig
+from plas.images import IMAGE_SUFFIXES
 from plas.labels import IGNORE
 from plas.labels.labelset import LabelSet, read_labelset
 from plas.yaml12 import load_yaml
@@ -56,7 +57,7 @@ class IngestLimits(Strict):
     max_member_bytes: int = Field(
         1 << 30, ge=1, description="refuse archive members larger than this when decompressed"
     )
-    image_extensions: tuple[str, ...] = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
+    image_extensions: tuple[str, ...] = IMAGE_SUFFIXES
 
 
 class PointsSource(Strict):

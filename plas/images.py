@@ -11,6 +11,7 @@ import io
 import os
 import re
 import warnings
+from collections.abc import Iterable
 from pathlib import Path
 
 import fsspec
@@ -18,6 +19,9 @@ import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
 from plas.labels.sources import Source, describe, read_bytes
+
+# What counts as an image (or mask) file everywhere: folders, archives, the CLI. Lower case.
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
 
 
 def decoder_reason(error: Exception) -> str:
@@ -136,3 +140,38 @@ def write_png_atomic(path: Path, array: np.ndarray) -> None:
     partial = path.with_name(f".{path.stem}.partial.png")
     write_png(partial, array)
     os.replace(partial, path)
+
+
+def list_images(folder: Path) -> dict[str, Path]:
+    """Image (or mask) files directly in ``folder`` by file name, sorted."""
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: no such folder")
+    return {
+        path.name: path
+        for path in sorted(folder.iterdir())
+        if path.is_file()
+        and path.suffix.lower() in IMAGE_SUFFIXES
+        and not path.name.startswith(".")
+    }
+
+
+def match_images(
+    names: Iterable[str], images: dict[str, Path]
+) -> tuple[dict[str, Path], list[str]]:
+    """Point-file image names -> image files: the exact file name, else a unique stem match
+    (CoralNet names may carry another extension than the files at hand)."""
+    by_stem: dict[str, list[Path]] = {}
+    for path in images.values():
+        by_stem.setdefault(path.stem, []).append(path)
+    matched: dict[str, Path] = {}
+    missing: list[str] = []
+    for name in names:
+        base = Path(name).name
+        candidates = by_stem.get(Path(base).stem, [])
+        if base in images:
+            matched[name] = images[base]
+        elif len(candidates) == 1:
+            matched[name] = candidates[0]
+        else:
+            missing.append(name)
+    return matched, missing

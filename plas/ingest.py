@@ -174,10 +174,6 @@ def decode_mask(
     return remap[raw]
 
 
-def _per_image_seed(seed: int, image_id: str) -> int:
-    return int(np.random.SeedSequence([seed, int(image_id[:16], 16)]).generate_state(1)[0])
-
-
 @dataclass
 class _NewImage:
     image_id: str
@@ -483,8 +479,7 @@ def _import_masks(
         found.add(target.image_id)
         report.masks_added += 1
         if survey.sample_points is not None:
-            seed = _per_image_seed(survey.sample_points.seed, target.image_id)
-            drawn = sample_points(mask, survey.sample_points.n, seed)
+            drawn = sample_points(mask, survey.sample_points.n, survey.sample_points.seed)
             sampled.append(
                 pd.DataFrame(
                     {

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-IGNORE = 255
+from plas.labels import IGNORE
 
 
 def confusion_matrix(

@@ -14,11 +14,10 @@ from plas.cli import main
 from plas.config import EngineConfig, PropagationConfig
 from plas.images import read_image
 from plas.labels.labelset import read_labelset
-from plas.labels.masks import read_index_mask
+from plas.labels.masks import read_index_mask, sample_points
 from plas.report.benchmark import (
     BenchmarkData,
     downscale_pair,
-    point_seed,
     run_benchmark,
     table_markdown,
     write_benchmark,
@@ -85,7 +84,8 @@ def test_every_method_sees_the_same_points(eilat_dir: Path) -> None:
     second = run_benchmark(data, methods=["nearest", "coralseg"], points_per_image=[25], grid_images=1)
     assert first.table.loc[0, "miou"] == second.table.loc[0, "miou"]
     assert first.grid_rows[0].points == second.grid_rows[0].points
-    assert point_seed(0, 0, 25) != point_seed(0, 1, 25)
+    # The benchmark draws what `plas sample-points --seed 0` draws from the same mask.
+    assert first.grid_rows[0].points == sample_points(data.masks[0], 25, 0)
 
 
 def test_benchmark_refuses_unknown_methods_and_mismatched_data(eilat_dir: Path) -> None:

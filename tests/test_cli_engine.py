@@ -10,13 +10,13 @@ import csv
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 from PIL import Image
 
 from plas import propagate
 from plas.cli import main
-from plas.cli.engine import derive_image_seed
 from plas.config import EngineConfig, PropagationConfig
 from plas.engine.features import build_encoder
 from plas.images import read_image
@@ -100,9 +100,35 @@ def test_sample_points_is_deterministic_per_seed(survey: Path, tmp_path: Path) -
 
     assert sample(0, tmp_path / "again.csv") == (survey / "points.csv").read_bytes()
     assert sample(1, tmp_path / "other.csv") != (survey / "points.csv").read_bytes()
-    # Each image has its own seed, so two images never share one sample pattern.
-    assert derive_image_seed(0, TILES[0]) != derive_image_seed(0, TILES[1])
-    assert derive_image_seed(0, TILES[0]) == derive_image_seed(0, TILES[0])
+    # Each mask has its own seed (from its pixels), so two masks never share a sample pattern.
+    points = pd.read_csv(survey / "points.csv")
+    first, second = (points[points["Name"] == t][["Row", "Column"]].to_numpy() for t in TILES)
+    assert len(first) == len(second) == POINTS_PER_IMAGE and not np.array_equal(first, second)
+
+
+def test_sample_points_draws_what_ingest_draws_from_the_same_masks(survey: Path, tmp_path: Path):
+    from plas.catalog import load_catalog
+    from plas.ingest import ingest_survey
+    from plas.store.parquet import read_images, read_points
+
+    catalog_path = tmp_path / "catalog.yaml"
+    catalog_path.write_text(
+        f"storage: {{root: {tmp_path / 'var'}}}\n"
+        "surveys:\n"
+        "  - id: tiles\n"
+        f"    images: {survey / 'images'}\n"
+        f"    masks: {{format: index_png, path: {survey / 'masks'}}}\n"
+        f"    sample_points: {{n: {POINTS_PER_IMAGE}, seed: 0}}\n"
+        f"    labelset: {{format: index_names, path: {survey / 'labelset.txt'}}}\n"
+    )
+    catalog = load_catalog(catalog_path)
+    ingest_survey(catalog, "tiles")
+    names = read_images(catalog.storage.root, "tiles").set_index("image_id")["name"]
+    ingested = read_points(catalog.storage.root, "tiles")
+    sampled = pd.read_csv(survey / "points.csv")
+    image = ingested["image_id"].map(names)
+    as_rows = sorted(zip(image, ingested["row"], ingested["column"], strict=True))
+    assert as_rows == sorted(zip(sampled["Name"], sampled["Row"], sampled["Column"], strict=True))
 
 
 def test_propagate_writes_masks_skips_existing_and_overwrites(

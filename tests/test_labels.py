@@ -9,11 +9,12 @@ from PIL import Image
 
 from plas.labels.coralnet import points_by_image, read_coralnet_points, write_coralnet_points
 from plas.labels.labelset import LabelSet, read_labelset
-from plas.labels.masks import colour_mask, read_colour_mask, read_index_mask, sample_points
+from plas.labels.masks import read_colour_mask, read_index_mask, sample_points
 from plas.labels.mlc import read_mlc_points
 from plas.labels.plain import read_plain_points
 from plas.labels.points import Points
 from plas.quarantine import Rejection
+from plas.report.overlay import colour_mask, palette_for
 
 SUIM_PALETTE = [(0, 0, 0), (0, 0, 255), (0, 255, 0), (0, 255, 255),
                 (255, 0, 0), (255, 0, 255), (255, 255, 0), (255, 255, 255)]  # fmt: skip
@@ -206,7 +207,7 @@ def test_colour_round_trip_and_index_rgb_refused(tmp_path):
         [{"code": "a", "colour": [10, 20, 30]}, {"code": "b", "colour": [200, 0, 0]}]
     )
     mask = np.array([[0, 1], [255, 1]], np.uint8)
-    rgb = colour_mask(mask, labelset)
+    rgb = colour_mask(mask, palette_for(labelset))
     path = tmp_path / "c.png"
     Image.fromarray(rgb).save(path)
     assert read_colour_mask(path, labelset).tolist() == [[0, 1], [255, 1]]

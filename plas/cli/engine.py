@@ -8,14 +8,14 @@ code is non-zero at the end when anything was refused.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from plas.images import list_images, match_images
 from plas.labels import IGNORE
 from plas.quarantine import Rejection
 from plas.report.overlay import COLOUR_SUFFIX, OVERLAY_SUFFIX, write_colour_outputs
@@ -28,8 +28,6 @@ if TYPE_CHECKING:
     from plas.labels.points import Points
     from plas.metrics import Scores
 
-IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp"})
-LABELSET_FORMAT_BY_SUFFIX = {".csv": "coralnet", ".txt": "index_names"}
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -85,7 +83,7 @@ def _register_sample_points(subparsers: argparse._SubParsersAction) -> None:
         "sample-points",
         help="sample sparse points from dense masks (CoralNet CSV)",
         description="Draw --n points per mask, uniformly over labelled pixels (not 255), with a "
-        "per-image seed derived from --seed and the mask's file name.",
+        "per-mask seed derived from --seed and the mask's pixels (ingest draws the same points).",
     )
     parser.add_argument("--masks", type=Path, required=True, help="folder of index masks")
     _add_labelset_arguments(parser)
@@ -129,36 +127,9 @@ def _register_colorize(subparsers: argparse._SubParsersAction) -> None:
 
 def load_labelset(path: Path, format: str | None = None) -> LabelSet:
     """Read a label set, inferring the format from the suffix unless one is given."""
-    from plas.labels.labelset import read_labelset
+    from plas.labels.labelset import labelset_format, read_labelset
 
-    if format is None:
-        format = LABELSET_FORMAT_BY_SUFFIX.get(path.suffix.lower())
-        if format is None:
-            raise ValueError(
-                f"{path}: cannot tell the label set format from the suffix {path.suffix!r}; "
-                "use --labelset-format coralnet|index_names"
-            )
-    return read_labelset(path, format)  # type: ignore[arg-type]
-
-
-def list_images(folder: Path) -> dict[str, Path]:
-    """Image (or mask) files directly in ``folder`` by file name, sorted."""
-    if not folder.is_dir():
-        raise FileNotFoundError(f"{folder}: no such folder")
-    return {
-        path.name: path
-        for path in sorted(folder.iterdir())
-        if path.is_file()
-        and path.suffix.lower() in IMAGE_SUFFIXES
-        and not path.name.startswith(".")
-    }
-
-
-def derive_image_seed(seed: int, name: str) -> int:
-    """A per-image seed from the run's seed and the image name: stable across runs, machines and
-    the order images are listed in (unlike an offset by position)."""
-    digest = hashlib.sha256(f"{seed}:{name}".encode()).digest()
-    return int.from_bytes(digest[:4], "little")
+    return read_labelset(path, format or labelset_format(path))  # type: ignore[arg-type]
 
 
 def report(problem: Rejection | str) -> None:
@@ -182,28 +153,6 @@ def propagation_config(args: argparse.Namespace) -> PropagationConfig:
 
     engine = EngineConfig(max_side=args.max_side, weights=args.weights, seed=args.seed)
     return PropagationConfig(engine=engine, ensemble=not args.single)
-
-
-def match_images(
-    names: Iterable[str], images: dict[str, Path]
-) -> tuple[dict[str, Path], list[str]]:
-    """Point-file image names -> image files: the exact file name, else a unique stem match
-    (CoralNet names may carry another extension than the files at hand)."""
-    by_stem: dict[str, list[Path]] = {}
-    for path in images.values():
-        by_stem.setdefault(path.stem, []).append(path)
-    matched: dict[str, Path] = {}
-    missing: list[str] = []
-    for name in names:
-        base = Path(name).name
-        candidates = by_stem.get(Path(base).stem, [])
-        if base in images:
-            matched[name] = images[base]
-        elif len(candidates) == 1:
-            matched[name] = candidates[0]
-        else:
-            missing.append(name)
-    return matched, missing
 
 
 def run_propagate(args: argparse.Namespace) -> int:
@@ -360,7 +309,7 @@ def run_sample_points(args: argparse.Namespace) -> int:
                 raise ValueError(
                     f"mask values {unknown} are not classes of the {len(labelset)}-class label set"
                 )
-            points = sample_points(mask, args.n, seed=derive_image_seed(args.seed, name))
+            points = sample_points(mask, args.n, args.seed)
         except (OSError, ValueError) as error:
             problems.append(Rejection(str(path), name, None, str(error)))
             report(problems[-1])

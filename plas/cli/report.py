@@ -12,10 +12,8 @@ import sys
 from pathlib import Path
 
 from plas.baselines import METHOD_NAMES
+from plas.images import IMAGE_SUFFIXES
 from plas.report import DEFAULT_METHODS, DEFAULT_POINTS
-
-LABELSET_FORMAT_BY_SUFFIX = {".csv": "coralnet", ".txt": "index_names"}
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -51,7 +49,9 @@ def _add_labelset(parser: argparse.ArgumentParser, required: bool) -> None:
 
 
 def _labelset_format(args: argparse.Namespace) -> str:
-    return args.labelset_format or LABELSET_FORMAT_BY_SUFFIX.get(args.labelset.suffix.lower(), "coralnet")
+    from plas.labels.labelset import labelset_format
+
+    return args.labelset_format or labelset_format(args.labelset)
 
 
 def _register_benchmark(subparsers: argparse._SubParsersAction) -> None:

@@ -66,6 +66,7 @@ def _logging() -> None:
 
 def run_train(args: argparse.Namespace) -> int:
     from plas.catalog import load_catalog
+    from plas.segment.card import model_dir
     from plas.segment.catalog_data import training_data
     from plas.segment.train import train_segmenter
 
@@ -75,8 +76,12 @@ def run_train(args: argparse.Namespace) -> int:
     config = catalog.training.model_copy(update=overrides)
     config = type(config).model_validate(config.model_dump())
     data = training_data(catalog, labels=args.labels)
-    out = args.out or default_model_dir(catalog.storage.root, args.labels,
-                                        data.description["dataset_hash"])
+    try:
+        out = args.out or model_dir(catalog.storage.root, args.labels,
+                                    data.description["dataset_hash"])
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     print(f"training on {len(data.train)} images, validating on {len(data.validation)} -> {out}")
     result = train_segmenter(data, config, out, resume=not args.restart)
     if result.resumed_from_epoch:
@@ -85,12 +90,6 @@ def run_train(args: argparse.Namespace) -> int:
     print(f"{result.epochs_completed} epochs; best validation mIoU {best} at epoch "
           f"{result.best_epoch}; model {result.best_checkpoint}")
     return 0
-
-
-def default_model_dir(root: str, labels: str, dataset_hash: str) -> Path:
-    if "://" in root:
-        raise SystemExit(f"storage root {root} is not a local folder: give --out")
-    return Path(root) / "models" / f"{labels}-{dataset_hash[:12]}"
 
 
 def run_predict(args: argparse.Namespace) -> int:

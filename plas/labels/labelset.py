@@ -7,6 +7,7 @@ import csv
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
 from plas.labels import IGNORE
@@ -116,9 +117,22 @@ class LabelSet:
         )
 
 
-def read_labelset(
-    source: Source, format: Literal["coralnet", "index_names"] = "coralnet"
-) -> LabelSet:
+LabelsetFormat = Literal["coralnet", "index_names"]
+LABELSET_FORMAT_BY_SUFFIX: dict[str, LabelsetFormat] = {".csv": "coralnet", ".txt": "index_names"}
+
+
+def labelset_format(path: str | Path) -> LabelsetFormat:
+    """The label set format a file's suffix implies (.csv = CoralNet, .txt = index names)."""
+    suffix = Path(str(path)).suffix.lower()
+    if suffix not in LABELSET_FORMAT_BY_SUFFIX:
+        raise ValueError(
+            f"{path}: cannot tell the label set format from the suffix {suffix!r}; "
+            "give the format (coralnet or index_names)"
+        )
+    return LABELSET_FORMAT_BY_SUFFIX[suffix]
+
+
+def read_labelset(source: Source, format: LabelsetFormat = "coralnet") -> LabelSet:
     """Read a CoralNet labelset CSV (``Short Code``/``Short_Code``, optional ``Name``) or an
     ``index: name`` text file (the ``255`` line names the ignore value and is not a class)."""
     if format == "coralnet":

@@ -16,6 +16,7 @@ from plas.labels import IGNORE
 from plas.labels.labelset import Colour, LabelSet
 from plas.labels.points import Points
 from plas.labels.sources import Source, describe, read_bytes
+from plas.seeds import derive_seed
 
 Palette = LabelSet | Sequence[Colour] | Mapping[Colour, int]
 
@@ -97,25 +98,19 @@ def read_colour_mask(
 
 def sample_points(mask: np.ndarray, n: int, seed: int, ignore: int = IGNORE) -> Points:
     """``n`` points drawn uniformly, without replacement, from the pixels of ``mask`` (``uint8
-    [H, W]``) that are not ``ignore``; all of them when fewer. Same seed, same points.
-    Points come back in row-major order."""
+    [H, W]``) that are not ``ignore``; all of them when fewer. Points come back in row-major order.
+
+    The generator is seeded from ``seed`` and the mask's pixels (:func:`plas.seeds.derive_seed`),
+    so the same mask and seed give the same points wherever they are drawn (ingest, ``plas
+    sample-points``, benchmarks), and two masks of one run never share a sample pattern."""
     mask = np.asarray(mask)
     if mask.ndim != 2:
         raise ValueError(f"sample_points needs a [H, W] mask, got shape {mask.shape}")
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
     candidates = np.flatnonzero(mask.ravel() != ignore)
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(derive_seed(seed, mask.astype(np.uint8, copy=False)))
     if n < candidates.size:
         candidates = np.sort(rng.choice(candidates, size=n, replace=False))
     rows, cols = np.divmod(candidates, mask.shape[1])
     return Points(rows=rows, cols=cols, classes=mask.ravel()[candidates])
-
-
-def colour_mask(mask: np.ndarray, colours: LabelSet | Sequence[Colour]) -> np.ndarray:
-    """``uint8 [H, W, 3]`` display colours of an index mask; 255 and unknown indices are black."""
-    if isinstance(colours, LabelSet):
-        colours = colours.colours
-    table = np.zeros((256, 3), np.uint8)
-    table[: len(colours)] = np.asarray(colours, np.uint8).reshape(-1, 3)
-    return table[np.asarray(mask, np.uint8)]

@@ -1,6 +1,6 @@
 """Side-by-side evaluation of propagation methods on images with dense ground-truth masks.
 
-Points are sampled from each mask with a fixed seed per image and count (the same points for
+Points are sampled from each mask with a seed from the run seed and the mask (the same points for
 every method); each method runs over all images, its masks are scored with a pooled confusion
 matrix (plas.metrics), and its wall time per image is recorded. :func:`run_benchmark` is pure
 (data in, tables out); :func:`write_benchmark` writes the Parquet/Markdown table, the mIoU plot
@@ -66,11 +66,6 @@ class BenchmarkResult:
     grid_points: int | None = None
 
 
-def point_seed(seed: int, image_index: int, count: int) -> int:
-    """The sampling seed of one image at one points count: fixed, and shared by every method."""
-    return seed * 1_000_003 + image_index * 1009 + count
-
-
 def run_benchmark(
     data: BenchmarkData,
     *,
@@ -98,10 +93,7 @@ def run_benchmark(
     grid_predictions: list[dict[str, np.ndarray]] = [{} for _ in range(grid_count)]
     grid_points_of: list[Points] = []
     for count in points_per_image:
-        points = [
-            sample_points(mask, count, seed=point_seed(seed, index, count))
-            for index, mask in enumerate(data.masks)
-        ]
+        points = [sample_points(mask, count, seed) for mask in data.masks]
         if count == grid_points:
             grid_points_of = points[:grid_count]
         for name in methods:

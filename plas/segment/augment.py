@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from plas.metrics import IGNORE
+from plas.labels import IGNORE
 
 GAIN_RANGE = (0.8, 1.2)
 GAMMA_RANGE = (0.8, 1.2)

@@ -13,6 +13,16 @@ from typing import Any
 from plas.version import code_version
 
 
+def model_dir(root: str, labels: str, dataset_hash: str) -> Path:
+    """Where a model trained on ``labels`` masks of a dataset goes under the storage root.
+
+    Training writes checkpoints with torch, which needs a local folder: a URL root is refused
+    (pass an explicit output folder instead)."""
+    if "://" in root:
+        raise ValueError(f"storage root {root} is not a local folder: give a model folder")
+    return Path(root) / "models" / f"{labels}-{dataset_hash[:12]}"
+
+
 def card_path(checkpoint: Path) -> Path:
     """``best.pt`` -> ``best.card.json``."""
     return checkpoint.with_suffix(".card.json")

@@ -20,7 +20,8 @@ import torch
 from PIL import Image
 from torch.utils.data import Dataset, Sampler
 
-from plas.metrics import IGNORE
+from plas.images import IMAGE_SUFFIXES
+from plas.labels import IGNORE
 from plas.quarantine import Rejection
 from plas.segment.augment import augment, random_crop
 
@@ -30,8 +31,6 @@ ArraySource = str | Path | Callable[[], np.ndarray]
 # local ImageNet encoder weights see the inputs they were trained on).
 CHANNEL_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 CHANNEL_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 
 
 @dataclass(frozen=True)

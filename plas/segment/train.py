@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 from plas.config import TrainConfig
-from plas.metrics import IGNORE
+from plas.labels import IGNORE
 from plas.segment.card import build_card, write_card
 from plas.segment.data import CropDataset, EpochSampler, Sample, in_memory
 from plas.segment.evaluate import evaluate_model

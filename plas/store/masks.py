@@ -340,11 +340,11 @@ def export_masks(
     label set's colours: for a person); agreement maps go to ``out/agreement/``.
     Returns how many were written."""
     from plas.images import write_png
-    from plas.labels.masks import colour_mask
+    from plas.report.overlay import colour_mask, palette_for
     from plas.store.parquet import read_images, read_labelset
 
     store = MaskStore(root)
-    labelset = read_labelset(root, survey)
+    palette = palette_for(read_labelset(root, survey))
     images = read_images(root, survey)
     stems = {i: PurePath(n).stem for i, n in zip(images["image_id"], images["name"])}
     repeated = {s for s in stems.values() if list(stems.values()).count(s) > 1}
@@ -358,7 +358,7 @@ def export_masks(
         if stem in repeated:
             stem = f"{stem}-{image_id[:12]}"
         write_png(out / "index" / f"{stem}.png", mask)
-        write_png(out / "colour" / f"{stem}.png", colour_mask(mask, labelset))
+        write_png(out / "colour" / f"{stem}.png", colour_mask(mask, palette))
         if agreement is not None:
             write_png(out / "agreement" / f"{stem}.png", agreement)
         written += 1
