@@ -1,6 +1,7 @@
 # Two entry points, each of which sets everything up on a fresh machine first:
 #   make demo   - run the whole pipeline on the built-in demo survey
-#   make test   - run the test suite
+#   make test   - run the test suite (what CI runs)
+#   make test-fast - the quick loop: no Prefect server, Dask cluster or slow end-to-end tests
 VENV ?= .venv
 PYTHON ?= python3
 BIN := $(VENV)/bin
@@ -8,7 +9,7 @@ export PREFECT_SERVER_ANALYTICS_ENABLED := false
 export DO_NOT_TRACK := 1
 export OMP_WAIT_POLICY := PASSIVE
 
-.PHONY: demo test install
+.PHONY: demo test test-fast install
 
 install: $(VENV)/.installed
 
@@ -26,3 +27,6 @@ demo: install
 
 test: install
 	$(BIN)/python -m pytest
+
+test-fast: install
+	$(BIN)/python -m pytest -q -m "not slow and not server"

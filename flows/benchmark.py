@@ -13,9 +13,9 @@ from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import NO_CACHE
 from pydantic import Field
 
-from plas_flows.params import SurveyParams
 from plas.catalog import load_catalog
 from plas.report import DEFAULT_METHODS, DEFAULT_POINTS
+from plas_flows.params import SurveyParams
 
 
 class BenchmarkParams(SurveyParams):

@@ -14,11 +14,11 @@ from prefect.cache_policies import NO_CACHE, CacheKeyFnPolicy
 from prefect.tasks import exponential_backoff
 from pydantic import Field
 
+from plas.cache_keys import cache_key
+from plas.catalog import load_catalog
 from plas_flows import runtime
 from plas_flows.params import FlowParams
 from plas_flows.retry import is_transient
-from plas.cache_keys import cache_key
-from plas.catalog import load_catalog
 
 
 class EvaluateParams(FlowParams):

@@ -13,9 +13,9 @@ from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 from prefect.tasks import exponential_backoff
 
+from plas.catalog import load_catalog
 from plas_flows.params import SurveyParams
 from plas_flows.retry import is_transient
-from plas.catalog import load_catalog
 
 
 @task(

@@ -11,13 +11,13 @@ from typing import Any
 
 from prefect import flow, get_run_logger
 
+from plas.catalog import load_catalog
 from plas_flows import runtime
 from plas_flows.evaluate import score_propagation_task
 from plas_flows.ingest import ingest_task
 from plas_flows.params import PropagateParams, ReprocessParams, TrainParams
 from plas_flows.propagate import PropagationSummary, propagate_survey
 from plas_flows.report import publish_run_report
-from plas.catalog import load_catalog
 
 
 @flow(name="reprocess-archive", log_prints=True)

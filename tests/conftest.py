@@ -20,6 +20,17 @@ os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
 os.environ["DO_NOT_TRACK"] = "1"
 
 
+# Fixtures that start a Prefect server or a Dask cluster: their tests are marked "server".
+SERVER_FIXTURES = {"prefect_api", "cluster", "scheduler"}
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m deselects by marker
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if SERVER_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.server)
+
+
 def shared_data_dir() -> Path:
     """The read-only sample data beside the checkout (``../shared/data``), or $PLAS_SHARED_DATA."""
     return Path(os.environ.get("PLAS_SHARED_DATA", REPO_ROOT.parent / "shared" / "data"))

@@ -18,12 +18,12 @@ from pathlib import Path
 import pytest
 from distributed import Client, LocalCluster
 
-from plas_flows import runtime
-from plas_flows.params import PropagateParams
-from plas_flows.propagate import propagate_survey
 from plas.catalog import load_catalog
 from plas.store import parquet
 from plas.store.masks import MaskStore
+from plas_flows import runtime
+from plas_flows.params import PropagateParams
+from plas_flows.propagate import propagate_survey
 from support.suim import SUIM_CODES, SURVEY, add_images, ingest, stored, suim_names, write_catalog
 
 REPO = Path(__file__).resolve().parents[1]
