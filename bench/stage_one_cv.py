@@ -421,6 +421,28 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
         print(f"{label:<28}" + "".join(f"{values.get(c, '-'):>13}" for c in counts))
     for label, per_count in choices.items():
         print(f"{label} chose, per fold: " + "; ".join(f"{c}: {', '.join(v)}" for c, v in per_count.items()))
+    _print_partial_encoders(cache, tiles, folds, counts, draws_at, fixed)
+
+
+def _print_partial_encoders(cache, tiles, folds, counts, draws_at, fixed) -> None:
+    """Encoder rows whose folds are not all done: scored on the folds that are, beside PLAS
+    fixed on the same tiles."""
+    for labels in ("dense", "points"):
+        method = encoder_method(labels)
+        for count in counts:
+            done = [
+                t.name for t in tiles
+                if all(cache.has(method, count, t.name, d) for d in range(draws_at[count]))
+            ]  # fmt: skip
+            if not done or len(done) == len(tiles):
+                continue
+            ours = [pooled_miou(cache, method, count, done, d) for d in range(draws_at[count])]
+            base = [pooled_miou(cache, fixed, count, done, d) for d in range(draws_at[count])]
+            gain = np.subtract(ours, base)
+            fold_ids = sorted({folds[t.photo] for t in tiles if t.name in done})
+            print(f"{labels} encoder @ {count} on the {len(done)} tiles of folds {fold_ids}: "
+                  f"{np.mean(ours):.1f} vs plas fixed {np.mean(base):.1f} "
+                  f"(gain {np.mean(gain):+.1f}, per draw {np.min(gain):+.1f}..{np.max(gain):+.1f})")
 
 
 @dataclass(frozen=True)

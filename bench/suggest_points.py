@@ -1,7 +1,7 @@
 """Point suggestions vs random points on the EilatMixx tiles, printed as one table.
 
-From ``--points`` random points per tile (plas.labels.masks.sample_points, seeds from
-plas.report.benchmark.point_seed, ``--draws`` draws), ``--added`` more points are placed either at
+From ``--points`` random points per tile (plas.labels.masks.sample_points, seeded by the draw
+and the mask, ``--draws`` draws), ``--added`` more points are placed either at
 random (``--extra-draws`` draws per initial draw) or by plas.report.suggest.suggest_points; a
 suggested point takes its class from the dense mask, as an annotator would, and one on an ignore
 pixel is dropped. Every point set is propagated by the PLAS ensemble and scored by one confusion
@@ -56,7 +56,7 @@ from torch import nn
 
 from plas import propagate
 from plas.catalog import SourcePhotoRule
-from plas.cli.engine import list_images
+from plas.images import list_images
 from plas.config import PropagationConfig
 from plas.engine.features import build_encoder, inference_encoder, pixel_features
 from plas.images import read_image
@@ -65,7 +65,7 @@ from plas.labels.labelset import read_labelset
 from plas.labels.masks import points_at, read_index_mask, sample_points
 from plas.labels.points import Points
 from plas.metrics import confusion_matrix, scores
-from plas.report.benchmark import downscale_pair, point_seed
+from plas.report.benchmark import downscale_pair
 from plas.report.suggest import suggest_points
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -146,13 +146,11 @@ def evaluate(tiles: list[Tile], args: argparse.Namespace, num_classes: int):
             features = pixel_features(tile.image, encoder, config.engine, device).cpu()
         for draw in range(args.draws):
             with clocks.timing("random"):
-                seed = point_seed(draw, tile.index, args.points)
-                initial = sample_points(tile.mask, args.points, seed=seed)
+                initial = sample_points(tile.mask, args.points, seed=draw)
             score(("random", draw), position, tile, initial, initial.rows[:0], initial.cols[:0])
             for extra in range(args.extra_draws):
                 with clocks.timing("random+random"):
-                    seed = point_seed(1000 * (extra + 1) + draw, tile.index, args.added)
-                    more = sample_points(tile.mask, args.added, seed=seed)
+                    more = sample_points(tile.mask, args.added, seed=1000 * (extra + 1) + draw)
                 score(("random+random", draw, extra), position, tile, initial, more.rows, more.cols)
             for weight in args.feature_weights:
                 with clocks.timing(f"suggested w={weight}"):
