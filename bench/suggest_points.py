@@ -105,7 +105,6 @@ class Clocks:
 
 @dataclass(frozen=True)
 class Tile:
-    index: int  # position among all tiles: fixes the point seeds whatever --limit is
     name: str
     image: np.ndarray  # uint8 [H, W, 3]
     mask: np.ndarray  # uint8 [H, W], 255 = ignore
@@ -114,11 +113,11 @@ class Tile:
 def load_tiles(eilat: Path, max_side: int, limit: int | None) -> list[Tile]:
     names = list(list_images(eilat / "images"))[:limit]
     tiles = []
-    for index, name in enumerate(names):
+    for name in names:
         image, mask = downscale_pair(
             read_image(eilat / "images" / name), read_index_mask(eilat / "labels" / name), max_side
         )
-        tiles.append(Tile(index, name, image, mask))
+        tiles.append(Tile(name, image, mask))
     return tiles
 
 
