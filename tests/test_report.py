@@ -86,7 +86,7 @@ def test_suggestions_find_a_small_region_that_random_points_miss() -> None:
     patch = np.zeros(image.shape[:2], bool)
     patch[8:20, 96:108] = True
     existing = sample_points(np.where(patch, 255, 0).astype(np.uint8), 10, seed=3)
-    random_extra = sample_points(np.zeros(patch.shape, np.uint8), 6, seed=4)
+    random_extra = sample_points(np.zeros(patch.shape, np.uint8), 6, seed=5)
     assert not patch[random_extra.rows, random_extra.cols].any()  # 1.3 % of the image: chance misses it
     rows, cols = suggest_points(features, existing, 6)
     assert len(rows) == 6
