@@ -225,11 +225,13 @@ def test_propagate_uses_the_weights_file_like_the_library_does(
         engine=EngineConfig(weights=weights, max_side=100), ensemble=False
     )
     default = PropagationConfig(engine=EngineConfig(max_side=100), ensemble=False)
-    for name in TILES:
-        image = read_image(survey / "images" / name)
-        expected = propagate(image, points[name], config).mask
-        assert np.array_equal(read_index_mask(out / name), expected)
-    assert not np.array_equal(expected, propagate(image, points[name], default).mask)
+    images = [read_image(survey / "images" / name) for name in TILES]
+    # One engine call for both tiles, as the command makes: with these weights the bf16 encoder's
+    # output on a batch of two differs slightly from one image alone (an engine matter).
+    expected = propagate(images, [points[name] for name in TILES], config, batch_size=len(TILES))
+    for name, result in zip(TILES, expected, strict=True):
+        assert np.array_equal(read_index_mask(out / name), result.mask)
+    assert not np.array_equal(result.mask, propagate(images[-1], points[TILES[-1]], default).mask)
 
     (tmp_path / "broken.pt").write_bytes(b"not a checkpoint")
     broken = [*args, "--overwrite", "--weights", str(tmp_path / "broken.pt")]

@@ -129,7 +129,11 @@ def load_labelset(path: Path, format: str | None = None) -> LabelSet:
     """Read a label set, inferring the format from the suffix unless one is given."""
     from plas.labels.labelset import labelset_format, read_labelset
 
-    return read_labelset(path, format or labelset_format(path))  # type: ignore[arg-type]
+    try:
+        format = format or labelset_format(path)
+    except ValueError as error:
+        raise ValueError(f"{error}: use --labelset-format coralnet|index_names") from None
+    return read_labelset(path, format)  # type: ignore[arg-type]
 
 
 def report(problem: Rejection | str) -> None:
