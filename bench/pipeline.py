@@ -77,7 +77,9 @@ def engine_alone(catalog_path: Path, batch_size: int) -> float:
     point_sets = []
     for image_id in images["image_id"]:
         rows = points[points.image_id == image_id]
-        point_sets.append(Points(*(rows[c].to_numpy(np.int32) for c in ("row", "column", "class_index"))))
+        point_sets.append(
+            Points(*(rows[c].to_numpy(np.int32) for c in ("row", "column", "class_index")))
+        )
     from plas_flows.runtime import torch_threads_per_worker
 
     torch.set_num_threads(torch_threads_per_worker(1))  # the same threads as one Dask worker gets
@@ -97,14 +99,24 @@ def through_flow(catalog_path: Path, warm_catalog: Path, workers: int) -> tuple[
     from plas_flows.propagate import propagate_survey
 
     threads = runtime.torch_threads_per_worker(workers)
-    with LocalCluster(
-        n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-        env={"OMP_NUM_THREADS": str(threads)},
-    ) as cluster, Client(cluster) as client:
+    with (
+        LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            env={"OMP_NUM_THREADS": str(threads)},
+        ) as cluster,
+        Client(cluster),  # keeps the cluster served while the flow runs
+    ):
         os.environ[runtime.SCHEDULER_ENV] = cluster.scheduler_address
-        propagate_survey(PropagateParams(catalog=str(warm_catalog), survey=SURVEY, refresh_cache=True))
+        propagate_survey(
+            PropagateParams(catalog=str(warm_catalog), survey=SURVEY, refresh_cache=True)
+        )
         started = time.perf_counter()
-        summary = propagate_survey(PropagateParams(catalog=str(catalog_path), survey=SURVEY, refresh_cache=True))
+        summary = propagate_survey(
+            PropagateParams(catalog=str(catalog_path), survey=SURVEY, refresh_cache=True)
+        )
         wall = time.perf_counter() - started
         del os.environ[runtime.SCHEDULER_ENV]
     assert summary.computed == summary.images, summary
@@ -130,7 +142,7 @@ def main() -> None:
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
     catalogs = {}
-    for label, chosen in (("warm", names[: 2]), ("timed", names[: args.images])):
+    for label, chosen in (("warm", names[:2]), ("timed", names[: args.images])):
         for workers in (1, 2):
             path = write_catalog(work / f"{label}-{workers}", args.data, chosen, args)
             ingest_survey(load_catalog(path), SURVEY)
@@ -139,7 +151,9 @@ def main() -> None:
     engine_before = engine_alone(catalogs["timed", 1], args.batch_size)
     flows = []
     for workers in (1, 2):
-        wall, on_worker = through_flow(catalogs["timed", workers], catalogs["warm", workers], workers)
+        wall, on_worker = through_flow(
+            catalogs["timed", workers], catalogs["warm", workers], workers
+        )
         busy = min(workers, -(-args.images // args.batch_size))  # workers that get a shard
         label = f"flow, {workers} Dask worker{'s' if workers > 1 else ''}"
         flows.append((label, workers, wall, on_worker, wall * busy))
@@ -148,16 +162,28 @@ def main() -> None:
     rows = [("engine alone (in memory)", 1, engine, engine, None), *flows]
 
     config = f"ensemble={not args.single}, max_side={args.max_side}, batch={args.batch_size}"
-    print(f"\nEilatMixx tiles, {args.images} images, {args.points} points, {config}, {os.cpu_count()} CPUs")
-    print("| method | images | workers | s/image (wall) | images/s | engine s/image on worker | overhead s/image | overhead % |")
+    print(
+        f"\nEilatMixx tiles, {args.images} images, {args.points} points, {config}, {os.cpu_count()} CPUs"
+    )
+    print(
+        "| method | images | workers | s/image (wall) | images/s | engine s/image on worker | overhead s/image | overhead % |"
+    )
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for method, workers, wall, on_worker, worker_seconds in rows:
         overhead = "" if worker_seconds is None else f"{worker_seconds - on_worker:.3f}"
-        share = "" if worker_seconds is None else f"{100 * (worker_seconds - on_worker) / on_worker:.1f}"
-        print(f"| {method} | {args.images} | {workers} | {wall:.3f} | {1 / wall:.2f} | {on_worker:.3f} | {overhead} | {share} |")
+        share = (
+            ""
+            if worker_seconds is None
+            else f"{100 * (worker_seconds - on_worker) / on_worker:.1f}"
+        )
+        print(
+            f"| {method} | {args.images} | {workers} | {wall:.3f} | {1 / wall:.2f} | {on_worker:.3f} | {overhead} | {share} |"
+        )
     scaling = rows[1][2] / rows[2][2]
-    print(f"\nscaling 1 -> 2 workers: {scaling:.2f}x images/s; flow (1 worker) vs engine alone: "
-          f"{rows[1][2] / engine:.2f}x the time per image")
+    print(
+        f"\nscaling 1 -> 2 workers: {scaling:.2f}x images/s; flow (1 worker) vs engine alone: "
+        f"{rows[1][2] / engine:.2f}x the time per image"
+    )
     shutil.rmtree(work, ignore_errors=True)
 
 

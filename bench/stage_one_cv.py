@@ -36,8 +36,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
+from plas.baselines.common import points_to_working, resample_nearest
+from plas.baselines.feature_nn import feature_space, nearest_in_space
 from plas.baselines.multilevel import (
     MultilevelConfig,
     join_from_finest,
@@ -46,14 +47,12 @@ from plas.baselines.multilevel import (
     mode_over_levels,
     superpixel_levels,
 )
-from plas.baselines.common import points_to_working, resample_nearest
-from plas.baselines.feature_nn import feature_space, nearest_in_space
 from plas.baselines.registry import MethodRegistry
 from plas.config import PropagationConfig
+from plas.engine.density import conflict_scale
 from plas.engine.ensemble import vote
 from plas.engine.features import FullResolutionFeatures, build_encoder, pixel_features
 from plas.engine.grid import grid_for
-from plas.engine.density import conflict_scale
 from plas.engine.pipeline import propagate
 from plas.engine.propagate import segment_classes
 from plas.engine.survey import fit_survey_classifier
@@ -90,7 +89,9 @@ def load_tiles(folder: Path, max_side: int, limit: int | None) -> list[Tile]:
     tiles = []
     for name in names[:limit]:
         image, mask = downscale_pair(
-            read_image(folder / "images" / name), read_index_mask(folder / "labels" / name), max_side
+            read_image(folder / "images" / name),
+            read_index_mask(folder / "labels" / name),
+            max_side,
         )
         tiles.append(Tile(name, image, mask))
     return tiles
@@ -163,7 +164,8 @@ def run_plas(
         classifiers = _survey_classifiers(tiles, count, draws, engine, encoder, num_classes)
         for factor in factors if count < tune_below else [1.0]:
             members = tuple(
-                m.model_copy(update={"conflict_weight": m.conflict_weight * factor}) for m in base.members
+                m.model_copy(update={"conflict_weight": m.conflict_weight * factor})
+                for m in base.members
             )
             config = base.model_copy(update={"engine": engine, "members": members})
             started = time.perf_counter()
@@ -211,7 +213,9 @@ def _survey_classifiers(tiles, count, draws, engine, encoder, num_classes):
             rows[draw].append(features[:, points.rows, points.cols].T.numpy())
             labels[draw].append(points.classes.astype(np.int64))
     return {
-        draw: fit_survey_classifier(np.concatenate(rows[draw]), np.concatenate(labels[draw]), num_classes)
+        draw: fit_survey_classifier(
+            np.concatenate(rows[draw]), np.concatenate(labels[draw]), num_classes
+        )
         for draw in range(draws)
     }
 
@@ -235,7 +239,8 @@ def run_baselines(
         started = time.perf_counter()
         for tile in tiles:
             todo = {
-                m: [d for d in range(draws) if not cache.has(m, count, tile.name, d)] for m in methods
+                m: [d for d in range(draws) if not cache.has(m, count, tile.name, d)]
+                for m in methods
             }
             if not any(todo.values()):
                 continue
@@ -255,7 +260,13 @@ def run_baselines(
                         mask = nearest_in_space(space, points, tile.mask.shape).mask
                     else:
                         mask = registry.method(method)([tile.image], [points])[0].mask
-                    cache.put(method, count, tile.name, draw, confusion_matrix(mask, tile.mask, num_classes))
+                    cache.put(
+                        method,
+                        count,
+                        tile.name,
+                        draw,
+                        confusion_matrix(mask, tile.mask, num_classes),
+                    )
         cache.save()
         log(f"baselines @ {count}: {time.perf_counter() - started:.0f} s")
 
@@ -300,7 +311,12 @@ def run_trained_encoders(
         for labels in ("dense", "points"):
             method = encoder_method(labels)
             label_counts = dense_counts if labels == "dense" and dense_counts else counts
-            if all(cache.has(method, c, t.name, d) for c in label_counts for t in test for d in range(draws)):
+            if all(
+                cache.has(method, c, t.name, d)
+                for c in label_counts
+                for t in test
+                for d in range(draws)
+            ):
                 continue
             samples = [
                 EncoderSample(t.image, t.mask if labels == "dense" else draw_points(t, ENCODER_POINTS, 0), t.name)
@@ -324,7 +340,13 @@ def run_trained_encoders(
                             continue
                         points = draw_points(tile, count, draw)
                         mask = propagate(tile.image, points, config, encoder=encoder).mask
-                        cache.put(method, count, tile.name, draw, confusion_matrix(mask, tile.mask, num_classes))
+                        cache.put(
+                            method,
+                            count,
+                            tile.name,
+                            draw,
+                            confusion_matrix(mask, tile.mask, num_classes),
+                        )
             cache.save()
 
 
@@ -395,7 +417,10 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
         row(method, method)
     row("plas fixed", fixed)
     choices: dict[str, dict[int, list[str]]] = defaultdict(dict)
-    for label, rules in (("plas density (cv)", ["similarity"]), ("plas density+rule (cv)", list(RULES))):
+    for label, rules in (
+        ("plas density (cv)", ["similarity"]),
+        ("plas density+rule (cv)", list(RULES)),
+    ):
         values = {}
         for count in counts:
             candidates = [
@@ -414,13 +439,18 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
     row("plas shipped (density auto)", values=shipped)
     for labels in ("dense", "points"):
         row(f"plas + {labels} encoder (cv)", encoder_method(labels))
-    print(f"EilatMixx {len(tiles)} tiles, {len(set(folds.values()))} photo folds; mIoU, mean ±std over point draws")
+    print(
+        f"EilatMixx {len(tiles)} tiles, {len(set(folds.values()))} photo folds; mIoU, mean ±std over point draws"
+    )
     print(f"{'draws':<28}" + "".join(f"{draws_at[c]:>13}" for c in counts))
     print(f"{'method':<28}" + "".join(f"{c:>13}" for c in counts))
     for label, values in rows:
         print(f"{label:<28}" + "".join(f"{values.get(c, '-'):>13}" for c in counts))
     for label, per_count in choices.items():
-        print(f"{label} chose, per fold: " + "; ".join(f"{c}: {', '.join(v)}" for c, v in per_count.items()))
+        print(
+            f"{label} chose, per fold: "
+            + "; ".join(f"{c}: {', '.join(v)}" for c, v in per_count.items())
+        )
     _print_partial_encoders(cache, tiles, folds, counts, draws_at, fixed)
 
 
@@ -440,9 +470,11 @@ def _print_partial_encoders(cache, tiles, folds, counts, draws_at, fixed) -> Non
             base = [pooled_miou(cache, fixed, count, done, d) for d in range(draws_at[count])]
             gain = np.subtract(ours, base)
             fold_ids = sorted({folds[t.photo] for t in tiles if t.name in done})
-            print(f"{labels} encoder @ {count} on the {len(done)} tiles of folds {fold_ids}: "
-                  f"{np.mean(ours):.1f} vs plas fixed {np.mean(base):.1f} "
-                  f"(gain {np.mean(gain):+.1f}, per draw {np.min(gain):+.1f}..{np.max(gain):+.1f})")
+            print(
+                f"{labels} encoder @ {count} on the {len(done)} tiles of folds {fold_ids}: "
+                f"{np.mean(ours):.1f} vs plas fixed {np.mean(base):.1f} "
+                f"(gain {np.mean(gain):+.1f}, per draw {np.min(gain):+.1f}..{np.max(gain):+.1f})"
+            )
 
 
 @dataclass(frozen=True)
@@ -454,20 +486,26 @@ class PointImage:
     points: Points
 
 
-def load_moorea(folder: Path, max_side: int, limit: int | None = None) -> tuple[list[PointImage], int]:
+def load_moorea(
+    folder: Path, max_side: int, limit: int | None = None
+) -> tuple[list[PointImage], int]:
     """The Moorea CoralNet export at ``max_side``: images and their points (``Off`` dropped, as
     the README's catalogue does), and the number of classes."""
     from plas.baselines.common import resize_image, working_shape
     from plas.labels.coralnet import points_by_image, read_coralnet_points
 
     labelset = read_labelset(folder / "labelset.csv", "coralnet").without(["Off"])
-    table, _ = read_coralnet_points(folder / "all_annotations.csv", labelset, label_map={"Off": None})
+    table, _ = read_coralnet_points(
+        folder / "all_annotations.csv", labelset, label_map={"Off": None}
+    )
     result = []
     for name, points in sorted(points_by_image(table).items())[:limit]:
         image = read_image(folder / "images" / name)
         shape = working_shape(*image.shape[:2], max_side)
         rows, cols = points_to_working(points, image.shape[:2], shape)
-        result.append(PointImage(name, resize_image(image, shape), Points(rows, cols, points.classes)))
+        result.append(
+            PointImage(name, resize_image(image, shape), Points(rows, cols, points.classes))
+        )
     return result, len(labelset)
 
 
@@ -488,8 +526,10 @@ def moorea_table(images: Sequence[PointImage], num_classes: int, splits: int, me
     engine = PropagationConfig().engine
     encoder = build_encoder(engine)
     registry = MethodRegistry(encoder=encoder)
-    print(f"Moorea CoralNet export, {len(images)} images at 690 px, {splits} splits; "
-          "scored at the held-out half of each image's points")
+    print(
+        f"Moorea CoralNet export, {len(images)} images at 690 px, {splits} splits; "
+        "scored at the held-out half of each image's points"
+    )
     print(f"{'method':<28}{'accuracy':>16}{'class recall':>16}")
     for method in methods:
         accuracy, recall = [], []
@@ -498,7 +538,9 @@ def moorea_table(images: Sequence[PointImage], num_classes: int, splits: int, me
             classifier = None
             if method == "plas survey":
                 features = [pixel_features(item.image, encoder, engine, "cpu") for item in images]
-                rows = np.concatenate([f[:, p.rows, p.cols].T.numpy() for f, (p, _) in zip(features, halves)])
+                rows = np.concatenate(
+                    [f[:, p.rows, p.cols].T.numpy() for f, (p, _) in zip(features, halves)]
+                )
                 labels = np.concatenate([p.classes for p, _ in halves]).astype(np.int64)
                 classifier = fit_survey_classifier(rows, labels, num_classes)
             matrix = np.zeros((num_classes, num_classes + 1), np.int64)
@@ -510,13 +552,19 @@ def moorea_table(images: Sequence[PointImage], num_classes: int, splits: int, me
             score = scores(matrix)
             accuracy.append(100 * score.pa)
             recall.append(100 * score.mpa)
-        print(f"{method:<28}{np.mean(accuracy):>10.1f} ±{np.std(accuracy):3.1f}"
-              f"{np.mean(recall):>10.1f} ±{np.std(recall):3.1f}", flush=True)
+        print(
+            f"{method:<28}{np.mean(accuracy):>10.1f} ±{np.std(accuracy):3.1f}"
+            f"{np.mean(recall):>10.1f} ±{np.std(recall):3.1f}",
+            flush=True,
+        )
 
 
 def _method_mask(method, registry, encoder, image, points, classifier) -> np.ndarray:
     """The mask of a baseline or registry method, or of PLAS with an engine setting changed."""
-    engine_update = {"plas survey": {"unlabelled_rule": "survey"}, "plas fixed": {"density": "fixed"}}
+    engine_update = {
+        "plas survey": {"unlabelled_rule": "survey"},
+        "plas fixed": {"density": "fixed"},
+    }
     if method not in engine_update:
         return registry.method(method)([image], [points])[0].mask
     config = PropagationConfig()
@@ -543,15 +591,20 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--limit", type=int, help="first N tiles only (smoke test)")
     parser.add_argument("--cache", type=Path, default=REPO_ROOT / "var" / "bench" / "stage_one_cv")
     parser.add_argument("--table-only", action="store_true", help="print from the cache")
-    parser.add_argument("--moorea", action="store_true", help="the Moorea held-out point table only")
+    parser.add_argument(
+        "--moorea", action="store_true", help="the Moorea held-out point table only"
+    )
     parser.add_argument(
         "--encoders", default="", help="point counts at which to train and score per-fold "
         "encoders (dense masks and points only), e.g. 100,300; none by default"
     )  # fmt: skip
     parser.add_argument("--encoder-iterations", type=int, help="default: EncoderTrainConfig's")
     parser.add_argument("--skip-plas", action="store_true", help="baselines only")
-    parser.add_argument("--dense-encoders", default="", help="counts for the dense encoder "
-                        "(default: those of --encoders)")
+    parser.add_argument(
+        "--dense-encoders",
+        default="",
+        help="counts for the dense encoder (default: those of --encoders)",
+    )
     parser.add_argument(
         "--encoders-only", action="store_true", help="only train and score the encoders"
     )

@@ -56,10 +56,18 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--encoder", default="resnet18")
     parser.add_argument("--points", type=int, default=300, help="points per training image")
-    parser.add_argument("--propagation-max-side", type=int, default=690,
-                        help="the engine optimises on images downscaled to this; 0 = full size")
-    parser.add_argument("--validation-fraction", type=float, default=0.25,
-                        help="share of source photos held out (0.25 = 3 of 12)")
+    parser.add_argument(
+        "--propagation-max-side",
+        type=int,
+        default=690,
+        help="the engine optimises on images downscaled to this; 0 = full size",
+    )
+    parser.add_argument(
+        "--validation-fraction",
+        type=float,
+        default=0.25,
+        help="share of source photos held out (0.25 = 3 of 12)",
+    )
     parser.add_argument("--labels", choices=("both", "propagated", "dense"), default="both")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--workers", type=int, default=0, help="DataLoader workers")
@@ -86,17 +94,17 @@ def propagated_samples(
     for start in range(0, len(missing), 4):
         batch = missing[start : start + 4]
         images = [load_image(s.image) for s in batch]
-        points = [
-            sample_points(read_index_mask(s.mask), args.points, args.seed)
-            for s in batch
-        ]
+        points = [sample_points(read_index_mask(s.mask), args.points, args.seed) for s in batch]
         started = time.perf_counter()
         results = plas.propagate(images, points, config, device=args.device, encoder=encoder)
         seconds += time.perf_counter() - started
         for sample, result in zip(batch, results, strict=True):
             write_png(cache / sample.name, result.mask)
-        print(f"  propagated {start + len(batch)}/{len(missing)} tiles "
-              f"({seconds / (start + len(batch)):.1f} s/tile)", flush=True)
+        print(
+            f"  propagated {start + len(batch)}/{len(missing)} tiles "
+            f"({seconds / (start + len(batch)):.1f} s/tile)",
+            flush=True,
+        )
     matrix = None
     samples = []
     for sample in train:
@@ -122,19 +130,31 @@ def main(argv: list[str] | None = None) -> int:
     train, validation = split_by_group(
         samples, validation_fraction=args.validation_fraction, seed=args.seed
     )
-    print(f"{len(train)} training tiles, {len(validation)} validation tiles; validation photos: "
-          f"{sorted({s.group for s in validation})}")
+    print(
+        f"{len(train)} training tiles, {len(validation)} validation tiles; validation photos: "
+        f"{sorted({s.group for s in validation})}"
+    )
     config = TrainConfig(
-        encoder=args.encoder, epochs=args.epochs, batch_size=args.batch_size, crop_size=args.crop,
-        crops_per_image=args.crops_per_image, scale=args.scale, num_workers=args.workers,
-        device=args.device, seed=args.seed, tile_size=512, tile_overlap=64,
+        encoder=args.encoder,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        crop_size=args.crop,
+        crops_per_image=args.crops_per_image,
+        scale=args.scale,
+        num_workers=args.workers,
+        device=args.device,
+        seed=args.seed,
+        tile_size=512,
+        tile_overlap=64,
     )
     label_sources: dict[str, list[Sample]] = {}
     if args.labels in ("both", "propagated"):
         propagated, per_image, quality = propagated_samples(train, args)
-        print(f"propagated labels vs dense on the training tiles: PA {quality['PA']:.2f} "
-              f"mPA {quality['mPA']:.2f} mIoU {quality['mIoU']:.2f}"
-              + (f" ({per_image:.1f} s/image to propagate)" if per_image else " (cached)"))
+        print(
+            f"propagated labels vs dense on the training tiles: PA {quality['PA']:.2f} "
+            f"mPA {quality['mPA']:.2f} mIoU {quality['mIoU']:.2f}"
+            + (f" ({per_image:.1f} s/image to propagate)" if per_image else " (cached)")
+        )
         label_sources[f"propagated ({args.points} points)"] = propagated
     if args.labels in ("both", "dense"):
         label_sources["dense"] = train
@@ -143,11 +163,13 @@ def main(argv: list[str] | None = None) -> int:
     for labels, train_samples in label_sources.items():
         run_dir = args.out / ("dense" if labels == "dense" else "propagated")
         print(f"training from {labels} masks -> {run_dir}", flush=True)
-        data = SegmentationData(train_samples, validation, class_names,
-                                {"dataset": "EilatMixx", "labels": labels})
+        data = SegmentationData(
+            train_samples, validation, class_names, {"dataset": "EilatMixx", "labels": labels}
+        )
         result = train_segmenter(data, config, run_dir, resume=False)
-        evaluation = evaluate_segmenter(result.last_checkpoint, validation,
-                                        out_dir=run_dir / "evaluation", device=args.device)
+        evaluation = evaluate_segmenter(
+            result.last_checkpoint, validation, out_dir=run_dir / "evaluation", device=args.device
+        )
         per_epoch = float(np.mean([r.seconds for r in result.history]))
         # Validation mIoU swings by points between epochs at this budget: also show the mean of
         # the last 5 epochs (the same photos, scored every epoch during training).
@@ -155,19 +177,25 @@ def main(argv: list[str] | None = None) -> int:
         rows.append((labels, len(train_samples), per_epoch, evaluation.scores.as_percent(), recent))
 
     print()
-    print(f"Stage Two on EilatMixx: {args.encoder}, {args.epochs} epochs, scale {args.scale}, "
-          f"crop {args.crop}, {args.crops_per_image} crops/image, device {args.device}; "
-          f"scored on the dense masks of {len(validation)} validation tiles")
+    print(
+        f"Stage Two on EilatMixx: {args.encoder}, {args.epochs} epochs, scale {args.scale}, "
+        f"crop {args.crop}, {args.crops_per_image} crops/image, device {args.device}; "
+        f"scored on the dense masks of {len(validation)} validation tiles"
+    )
     print("| labels | images | s/epoch | PA | mPA | mIoU | mIoU, mean of last 5 epochs |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for labels, images, per_epoch, pct, recent in rows:
-        print(f"| {labels} | {images} | {per_epoch:.1f} | {pct['PA']:.2f} | {pct['mPA']:.2f} "
-              f"| {pct['mIoU']:.2f} | {recent:.2f} |")
+        print(
+            f"| {labels} | {images} | {per_epoch:.1f} | {pct['PA']:.2f} | {pct['mPA']:.2f} "
+            f"| {pct['mIoU']:.2f} | {recent:.2f} |"
+        )
     if len(rows) == 2 and rows[1][3]["mIoU"] > 0 and rows[1][4] > 0:
         ratio = rows[0][3]["mIoU"] / rows[1][3]["mIoU"]
         smoothed = rows[0][4] / rows[1][4]
-        print(f"\nmIoU ratio propagated / dense: {100 * ratio:.1f} % (last epoch), "
-              f"{100 * smoothed:.1f} % (last 5 epochs); paper, UCSD Mosaics: 94 %")
+        print(
+            f"\nmIoU ratio propagated / dense: {100 * ratio:.1f} % (last epoch), "
+            f"{100 * smoothed:.1f} % (last 5 epochs); paper, UCSD Mosaics: 94 %"
+        )
     return 0
 
 

@@ -56,10 +56,9 @@ from torch import nn
 
 from plas import propagate
 from plas.catalog import SourcePhotoRule
-from plas.images import list_images
 from plas.config import PropagationConfig
 from plas.engine.features import build_encoder, inference_encoder, pixel_features
-from plas.images import read_image
+from plas.images import list_images, read_image
 from plas.labels import IGNORE
 from plas.labels.labelset import read_labelset
 from plas.labels.masks import points_at, read_index_mask, sample_points
@@ -126,14 +125,20 @@ def evaluate(tiles: list[Tile], args: argparse.Namespace, num_classes: int):
     suggestions lost per feature weight (on an ignore pixel, or fewer than asked for)."""
     config = PropagationConfig()
     device = torch.device(args.device)
-    encoder = LastInputEncoder(build_encoder(config.engine, device), config.engine.precision, device)
+    encoder = LastInputEncoder(
+        build_encoder(config.engine, device), config.engine.precision, device
+    )
     member = config.single
     shape = (len(tiles), num_classes, num_classes + 1)
-    matrices: dict[tuple, np.ndarray] = defaultdict(lambda: np.zeros(shape, np.int64))  # [tiles, C, C + 1]
+    matrices: dict[tuple, np.ndarray] = defaultdict(
+        lambda: np.zeros(shape, np.int64)
+    )  # [tiles, C, C + 1]
     clocks = Clocks()
     dropped: dict[float, int] = defaultdict(int)
 
-    def score(key: tuple, position: int, tile: Tile, initial: Points, rows: np.ndarray, cols: np.ndarray):
+    def score(
+        key: tuple, position: int, tile: Tile, initial: Points, rows: np.ndarray, cols: np.ndarray
+    ):
         """Propagate the initial points plus the added pixels (labelled from the mask) and score."""
         rows, cols = np.concatenate((initial.rows, rows)), np.concatenate((initial.cols, cols))
         points = points_at(tile.mask, rows, cols)
@@ -157,7 +162,9 @@ def evaluate(tiles: list[Tile], args: argparse.Namespace, num_classes: int):
                         features, initial, args.added, num_superpixels=config.engine.num_superpixels,
                         sigma_xy=member.sigma_xy, sigma_feature=member.sigma_feature, feature_weight=weight,
                     )  # fmt: skip
-                dropped[weight] += int((tile.mask[rows, cols] == IGNORE).sum()) + args.added - len(rows)
+                dropped[weight] += (
+                    int((tile.mask[rows, cols] == IGNORE).sum()) + args.added - len(rows)
+                )
                 score(("suggested", weight, draw), position, tile, initial, rows, cols)
         print(f"  {tile.name}: done ({position + 1}/{len(tiles)})", file=sys.stderr, flush=True)
     return matrices, clocks, dropped
@@ -172,7 +179,9 @@ def mious(matrices: dict[tuple, np.ndarray], keys: list[tuple], tiles=slice(None
     return [miou(matrices[key][tiles].sum(0)) for key in keys]
 
 
-def cross_validated(matrices, tiles: list[Tile], args: argparse.Namespace) -> tuple[list[float], list[str]]:
+def cross_validated(
+    matrices, tiles: list[Tile], args: argparse.Namespace
+) -> tuple[list[float], list[str]]:
     """Held-out mIoU per draw, each fold's tiles suggested with the weight its other folds chose."""
     photos = sorted({PHOTO.key(tile.name) for tile in tiles})
     fold_of_photo = {photo: i % args.folds for i, photo in enumerate(photos)}
@@ -183,7 +192,9 @@ def cross_validated(matrices, tiles: list[Tile], args: argparse.Namespace) -> tu
         train = fold != k
         weight = max(
             args.feature_weights,
-            key=lambda w: np.mean(mious(matrices, [("suggested", w, d) for d in range(args.draws)], train)),
+            key=lambda w: np.mean(
+                mious(matrices, [("suggested", w, d) for d in range(args.draws)], train)
+            ),
         )
         chosen.append(f"fold {k}: w={weight}")
         for draw in range(args.draws):
@@ -201,17 +212,27 @@ def row(method: str, images: int, values: list[float], seconds: tuple[float, flo
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--max-side", type=int, default=690, help="longest side (690: 690x460, half res.)")
+    parser.add_argument(
+        "--max-side", type=int, default=690, help="longest side (690: 690x460, half res.)"
+    )
     parser.add_argument("--limit", type=int, help="use only the first N tiles")
     parser.add_argument("--draws", type=int, default=5, help="draws of the initial random points")
-    parser.add_argument("--extra-draws", type=int, default=2, help="added random draws per initial draw")
+    parser.add_argument(
+        "--extra-draws", type=int, default=2, help="added random draws per initial draw"
+    )
     parser.add_argument("--points", type=int, default=25, help="initial random points per tile")
     parser.add_argument("--added", type=int, default=25, help="points added per tile")
-    parser.add_argument("--feature-weights", type=lambda s: [float(v) for v in s.split(",")],
-                        default=[1.5, 3.0, 6.0], help="candidate feature weights, comma-separated")
+    parser.add_argument(
+        "--feature-weights",
+        type=lambda s: [float(v) for v in s.split(",")],
+        default=[1.5, 3.0, 6.0],
+        help="candidate feature weights, comma-separated",
+    )
     parser.add_argument("--folds", type=int, default=4, help="photo-level cross-validation folds")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--data", type=Path, help="EilatMixx folder (default: ../shared/data/eilatmixx)")
+    parser.add_argument(
+        "--data", type=Path, help="EilatMixx folder (default: ../shared/data/eilatmixx)"
+    )
     return parser.parse_args(argv)
 
 
@@ -237,14 +258,20 @@ def main(argv: list[str] | None = None) -> int:
 
     def suggesting(weight: float) -> tuple[float, float]:
         """Features of the tile plus the selection, per image."""
-        return tuple(np.add(per_image("features", len(tiles)), per_image(f"suggested w={weight}", calls)))
+        return tuple(
+            np.add(per_image("features", len(tiles)), per_image(f"suggested w={weight}", calls))
+        )
 
     random_only = mious(matrices, [("random", d) for d in draws])
-    random_more = mious(matrices, [("random+random", d, e) for d in draws for e in range(args.extra_draws)])
+    random_more = mious(
+        matrices, [("random+random", d, e) for d in draws for e in range(args.extra_draws)]
+    )
     held_out, chosen = cross_validated(matrices, tiles, args)
     height, width = tiles[0].mask.shape
-    print(f"EilatMixx {width}x{height}, {len(tiles)} tiles, {args.points} random points + {args.added} "
-          f"added, {args.draws} draws ({args.extra_draws} of the added random points each), PLAS ensemble")
+    print(
+        f"EilatMixx {width}x{height}, {len(tiles)} tiles, {args.points} random points + {args.added} "
+        f"added, {args.draws} draws ({args.extra_draws} of the added random points each), PLAS ensemble"
+    )
     print("| method | images | draws | s/image | cpu s/image | mIoU | spread: std (min-max) |")
     print("|---|---|---|---|---|---|---|")
     print(row(f"{args.points} random", len(tiles), random_only, per_image("random", calls)))
@@ -261,8 +288,10 @@ def main(argv: list[str] | None = None) -> int:
     gains = np.subtract(held_out, per_draw)
     print(f"\ncross-validated suggested - random, paired by initial draw: {np.mean(gains):+.1f} "
           f"(min {min(gains):+.1f}, max {max(gains):+.1f}); chosen: {', '.join(chosen)}")  # fmt: skip
-    print("suggestions dropped (ignore pixel or no room), per tile and draw: "
-          + ", ".join(f"w={w}: {dropped[w] / calls:.2f}" for w in args.feature_weights))
+    print(
+        "suggestions dropped (ignore pixel or no room), per tile and draw: "
+        + ", ".join(f"w={w}: {dropped[w] / calls:.2f}" for w in args.feature_weights)
+    )
     return 0
 
 

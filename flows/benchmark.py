@@ -23,7 +23,9 @@ class BenchmarkParams(SurveyParams):
     points: list[int] = Field(list(DEFAULT_POINTS), description="points per image to sample")
     limit: int | None = Field(None, ge=1, description="first N images only")
     max_side: int | None = Field(None, ge=16, description="downscale images to this longest side")
-    out: str | None = Field(None, description="output folder; None = <storage root>/benchmarks/<survey>")
+    out: str | None = Field(
+        None, description="output folder; None = <storage root>/benchmarks/<survey>"
+    )
 
 
 @task(name="run-benchmark", cache_policy=NO_CACHE)
@@ -39,7 +41,9 @@ def benchmark_task(params: BenchmarkParams) -> dict[str, Any]:
     logger = get_run_logger()
     catalog = load_catalog(params.catalog)
     data = load_benchmark_data(catalog, params.survey, limit=params.limit, max_side=params.max_side)
-    result = run_benchmark(data, methods=params.methods, points_per_image=params.points, progress=logger.info)
+    result = run_benchmark(
+        data, methods=params.methods, points_per_image=params.points, progress=logger.info
+    )
     out = params.out or f"{catalog.storage.root}/benchmarks/{params.survey}"
     paths = write_benchmark(result, out)
     return {
@@ -63,7 +67,11 @@ def benchmark_methods(params: BenchmarkParams) -> dict[str, Any]:
     outcome = benchmark_task(params)
     key = "benchmark-" + "".join(c if c.isalnum() else "-" for c in params.survey.lower())
     create_table_artifact(outcome["rows"], key=key, description=f"Benchmark on {params.survey}")
-    figures = [f"![{name}]({_embedded_png(path)})" for name, path in outcome["files"].items() if path.endswith(".png")]
+    figures = [
+        f"![{name}]({_embedded_png(path)})"
+        for name, path in outcome["files"].items()
+        if path.endswith(".png")
+    ]
     create_markdown_artifact(
         "\n\n".join([f"# Benchmark: {params.survey}", outcome["markdown"], *figures]),
         key=key + "-report",

@@ -18,11 +18,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Ingest, propagate, store, train and evaluate the surveys of CATALOG.",
     )
     parser.add_argument("catalog", type=Path, help="catalog.yaml")
-    parser.add_argument("--survey", action="append", dest="surveys", metavar="ID",
-                        help="only this survey (repeatable); default every survey")
+    parser.add_argument(
+        "--survey",
+        action="append",
+        dest="surveys",
+        metavar="ID",
+        help="only this survey (repeatable); default every survey",
+    )
     parser.add_argument("--no-train", action="store_true", help="stop after propagation")
-    parser.add_argument("--batch-size", type=int, default=None,
-                        help="images per Dask task (default: the catalog's compute.batch_size)")
+    parser.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help="images per Dask task (default: the catalog's compute.batch_size)",
+    )
     parser.set_defaults(handler=run)
 
 
@@ -42,8 +51,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _scores(result: dict) -> str:
-    return (f"PA {100 * result['pa']:.1f}  mPA {100 * result['mpa']:.1f}  "
-            f"mIoU {100 * result['miou']:.1f}  ({result['ground_truth']}, {result['images']} images)")
+    return (
+        f"PA {100 * result['pa']:.1f}  mPA {100 * result['mpa']:.1f}  "
+        f"mIoU {100 * result['miou']:.1f}  ({result['ground_truth']}, {result['images']} images)"
+    )
 
 
 def summary_lines(result: dict) -> list[str]:
@@ -59,7 +70,9 @@ def summary_lines(result: dict) -> list[str]:
             lines.append(f"    propagated masks vs dense ground truth: {_scores(score)}")
     evaluation = result.get("evaluation")
     if evaluation:
-        lines.append(f"  segmenter {evaluation['checkpoint']} ({evaluation['epochs_completed']} epochs):")
+        lines.append(
+            f"  segmenter {evaluation['checkpoint']} ({evaluation['epochs_completed']} epochs):"
+        )
         for survey, score in evaluation["evaluations"].items():
             lines.append(f"    {survey} {score['split']} split: {_scores(score)}")
     return lines

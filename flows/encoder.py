@@ -14,10 +14,10 @@ from prefect import flow, get_run_logger, task
 from prefect.cache_policies import CacheKeyFnPolicy
 from prefect.tasks import exponential_backoff
 
+from plas.catalog import load_catalog
 from plas_flows import runtime
 from plas_flows.params import TrainEncoderParams
 from plas_flows.retry import is_transient
-from plas.catalog import load_catalog
 
 
 def _encoder_cache_key(context: Any, parameters: dict[str, Any]) -> str:
@@ -40,8 +40,9 @@ def train_encoder_task(
     from plas.encoder.catalog import train_encoder
 
     config = EncoderTrainConfig.model_validate_json(config_json)
-    result = train_encoder(load_catalog(catalog_path), survey_ids, out, config,
-                           progress=get_run_logger().info)
+    result = train_encoder(
+        load_catalog(catalog_path), survey_ids, out, config, progress=get_run_logger().info
+    )
     return {
         "weights": str(result.weights),
         "iterations_completed": result.iterations_completed,
@@ -62,6 +63,9 @@ def train_encoder(params: TrainEncoderParams) -> dict[str, Any]:
     out = params.out or str(default_weights_path(catalog, surveys, params.config))
     storage = runtime.result_storage(catalog.storage.root)
     return train_encoder_task.with_options(result_storage=storage)(
-        params.catalog, surveys, out, params.config.model_dump_json(),
+        params.catalog,
+        surveys,
+        out,
+        params.config.model_dump_json(),
         encoder_training_key(catalog, surveys, params.config),
     )

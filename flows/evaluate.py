@@ -30,7 +30,12 @@ def _evaluation_key(context: Any, parameters: dict[str, Any]) -> str:
 
     sets = evaluation_sets(load_catalog(parameters["catalog_path"]))
     identity = sorted(
-        [entry.survey, entry.split, entry.ground_truth, sorted(str(s.image_id or s.name) for s in entry.samples)]
+        [
+            entry.survey,
+            entry.split,
+            entry.ground_truth,
+            sorted(str(s.image_id or s.name) for s in entry.samples),
+        ]
         for entry in sets
     )
     return cache_key("evaluate", parameters["model_sha256"], identity)
@@ -44,7 +49,9 @@ def _evaluation_key(context: Any, parameters: dict[str, Any]) -> str:
     retry_delay_seconds=exponential_backoff(backoff_factor=2),
     retry_condition_fn=is_transient,
 )
-def evaluate_task(catalog_path: str, model_path: str, model_sha256: str) -> dict[str, dict[str, Any]]:
+def evaluate_task(
+    catalog_path: str, model_path: str, model_sha256: str
+) -> dict[str, dict[str, Any]]:
     """Scores per evaluated survey (and figures + per-class tables beside the checkpoint)."""
     from plas.segment.catalog_data import evaluation_sets
     from plas.segment.evaluate import evaluate_segmenter as evaluate
@@ -53,8 +60,13 @@ def evaluate_task(catalog_path: str, model_path: str, model_sha256: str) -> dict
     results = {}
     for entry in evaluation_sets(catalog):
         out = Path(model_path).parent / f"evaluation-{entry.split}" / entry.survey
-        result = evaluate(model_path, entry.samples, ground_truth=entry.ground_truth, out_dir=out,
-                          device=catalog.training.device)
+        result = evaluate(
+            model_path,
+            entry.samples,
+            ground_truth=entry.ground_truth,
+            out_dir=out,
+            device=catalog.training.device,
+        )
         results[entry.survey] = {**result.summary(), "split": entry.split, "files": result.files}
     return results
 
@@ -64,7 +76,9 @@ def evaluate_segmenter(params: EvaluateParams) -> dict[str, dict[str, Any]]:
     from plas.segment.card import file_sha256
 
     catalog = load_catalog(params.catalog)
-    task_with_storage = evaluate_task.with_options(result_storage=runtime.result_storage(catalog.storage.root))
+    task_with_storage = evaluate_task.with_options(
+        result_storage=runtime.result_storage(catalog.storage.root)
+    )
     return task_with_storage(params.catalog, params.model, file_sha256(Path(params.model)))
 
 
@@ -79,7 +93,8 @@ def score_propagation_task(catalog_path: str, survey: str) -> dict[str, Any] | N
     root = load_catalog(catalog_path).storage.root
     store = MaskStore(root)
     ids = [
-        i for i in read_images(root, survey)["image_id"]
+        i
+        for i in read_images(root, survey)["image_id"]
         if store.has(survey, i) and store.has(survey, i, kind="ground_truth")
     ]
     if not ids:

@@ -27,7 +27,9 @@ class PredictParams(SurveyParams):
 
 
 def _prediction_key(context: Any, parameters: dict[str, Any]) -> str:
-    return cache_key("predict", parameters["model_sha256"], parameters["survey"], parameters["image_ids"])
+    return cache_key(
+        "predict", parameters["model_sha256"], parameters["survey"], parameters["image_ids"]
+    )
 
 
 @task(
@@ -67,4 +69,6 @@ def predict_survey(params: PredictParams) -> dict[str, Any]:
     catalog = load_catalog(params.catalog)
     image_ids = sorted(read_images(catalog.storage.root, params.survey)["image_id"])
     predict = predict_task.with_options(result_storage=runtime.result_storage(catalog.storage.root))
-    return predict(params.catalog, params.survey, params.model, file_sha256(Path(params.model)), image_ids)
+    return predict(
+        params.catalog, params.survey, params.model, file_sha256(Path(params.model)), image_ids
+    )

@@ -82,7 +82,9 @@ def _shard_cache_key(context: Any, parameters: dict[str, Any]) -> str:
     retry_jitter_factor=0.5,
     retry_condition_fn=is_transient,
 )
-def propagate_shard_task(shard: Shard, index: int, resources: dict[str, float] | None) -> list[ImageOutcome]:
+def propagate_shard_task(
+    shard: Shard, index: int, resources: dict[str, float] | None
+) -> list[ImageOutcome]:
     """Run one shard on the Dask cluster and wait for its small list of outcomes."""
     client = runtime.active_client()
     if client is None:
@@ -139,7 +141,11 @@ def make_shards(
     ]
 
 
-@flow(name="propagate-survey", task_runner=ThreadPoolTaskRunner(max_workers=SHARDS_IN_FLIGHT), log_prints=True)
+@flow(
+    name="propagate-survey",
+    task_runner=ThreadPoolTaskRunner(max_workers=SHARDS_IN_FLIGHT),
+    log_prints=True,
+)
 def propagate_survey(params: PropagateParams) -> PropagationSummary:
     """Propagate every image of one survey into the Zarr mask store."""
     logger = get_run_logger()
@@ -165,12 +171,16 @@ def propagate_survey(params: PropagateParams) -> PropagationSummary:
         refresh_cache=params.refresh_cache,
     )
     progress = create_progress_artifact(
-        0.0, key=f"propagation-{_artifact_slug(params.survey)}", description=f"{params.survey}: shards done"
+        0.0,
+        key=f"propagation-{_artifact_slug(params.survey)}",
+        description=f"{params.survey}: shards done",
     )
     outcomes: list[ImageOutcome] = []
     failures: list[str] = []
     cache_hits = images_from_cache = 0
-    with runtime.dask_client(catalog.compute.scheduler_address, catalog.compute.n_workers) as client:
+    with runtime.dask_client(
+        catalog.compute.scheduler_address, catalog.compute.n_workers
+    ) as client:
         register_encoder_plugin(client, shards, catalog.compute.device)
         resources = runtime.gpu_resources(client)
         futures = [shard_task.submit(shard, index, resources) for index, shard in enumerate(shards)]
@@ -186,7 +196,9 @@ def propagate_survey(params: PropagateParams) -> PropagationSummary:
             update_progress_artifact(progress, 100.0 * done / len(shards))
     quarantine_outcomes(catalog.storage.root, params.survey, outcomes)
     MaskStore(catalog.storage.root).consolidate()
-    summary = _summarise(params.survey, jobs, shards, outcomes, cache_hits, images_from_cache, started)
+    summary = _summarise(
+        params.survey, jobs, shards, outcomes, cache_hits, images_from_cache, started
+    )
     _publish_table(summary)
     logger.info("propagation of %s: %s", params.survey, summary.model_dump())
     if failures:
@@ -209,7 +221,9 @@ def register_encoder_plugin(client: Any, shards: list[Shard], device: str) -> No
     client.register_plugin(EncoderPlugin(shards[0].config.engine, threads, device), name=name)
 
 
-def _summarise(survey, jobs, shards, outcomes, cache_hits, images_from_cache, started) -> PropagationSummary:
+def _summarise(
+    survey, jobs, shards, outcomes, cache_hits, images_from_cache, started
+) -> PropagationSummary:
     counts = Counter(o.status for o in outcomes)
     computed = [o.seconds for o in outcomes if o.status == "computed"]
     return PropagationSummary(
@@ -238,10 +252,14 @@ def _publish_table(summary: PropagationSummary) -> None:
         "from cache / already stored": summary.images_from_cache + summary.already_stored,
         "quarantined": summary.quarantined,
         "s/image (engine)": round(summary.engine_seconds_per_image, 3),
-        "s/image (wall)": round(summary.seconds / max(1, masks_written), 3) if masks_written else None,
+        "s/image (wall)": round(summary.seconds / max(1, masks_written), 3)
+        if masks_written
+        else None,
     }
     create_table_artifact(
-        [row], key=f"survey-{_artifact_slug(summary.survey)}", description=f"Propagation of {summary.survey}"
+        [row],
+        key=f"survey-{_artifact_slug(summary.survey)}",
+        description=f"Propagation of {summary.survey}",
     )
 
 

@@ -28,8 +28,10 @@ def publish_run_report(
 ) -> str:
     """Create the run's markdown artifact and return its text."""
     lines = ["# PLAS run report", "", "## Propagation", ""]
-    lines += ["| survey | images | points | masks written | from cache / stored | quarantined | s/image |",
-              "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    lines += [
+        "| survey | images | points | masks written | from cache / stored | quarantined | s/image |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
     for survey, summary in propagated.items():
         s = summary.model_dump() if hasattr(summary, "model_dump") else summary
         lines.append(
@@ -38,14 +40,18 @@ def publish_run_report(
             f"{s['engine_seconds_per_image']:.3f} |"
         )
     lines += ["", "## Propagated masks against dense ground truth", ""]
-    lines += [_score_line(survey, score) for survey, score in stage_one.items() if score] or ["No survey has dense masks."]
+    lines += [_score_line(survey, score) for survey, score in stage_one.items() if score] or [
+        "No survey has dense masks."
+    ]
     lines += ["", "## Segmenter", ""]
     lines += _metrics_lines(evaluation)
     lines += ["", "## Overlays (image | points | mask)", ""]
     for survey in propagated:
         lines += _overlay_lines(catalog, survey)
     markdown = "\n".join(lines)
-    create_markdown_artifact(markdown, key="plas-run-report", description="PLAS run: metrics and overlays")
+    create_markdown_artifact(
+        markdown, key="plas-run-report", description="PLAS run: metrics and overlays"
+    )
     return markdown
 
 
@@ -56,14 +62,18 @@ def _score_line(survey: str, result: dict[str, Any]) -> str:
     )
     per_class = result.get("per_class_iou", {})
     if per_class:
-        line += "\n  - per-class IoU: " + ", ".join(f"{k} {100 * v:.1f}" for k, v in per_class.items())
+        line += "\n  - per-class IoU: " + ", ".join(
+            f"{k} {100 * v:.1f}" for k, v in per_class.items()
+        )
     return line
 
 
 def _metrics_lines(evaluation: dict[str, Any] | None) -> list[str]:
     if not evaluation:
         return ["Not trained in this run."]
-    lines = [_score_line(survey, result) for survey, result in evaluation.get("evaluations", {}).items()]
+    lines = [
+        _score_line(survey, result) for survey, result in evaluation.get("evaluations", {}).items()
+    ]
     if evaluation.get("checkpoint"):
         lines.append(f"- checkpoint: `{evaluation['checkpoint']}`")
     return lines or ["No evaluation surveys."]

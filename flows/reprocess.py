@@ -34,7 +34,9 @@ def reprocess_archive(params: ReprocessParams) -> dict[str, Any]:
         for survey_id in survey_ids:
             ingested[survey_id] = ingest_task(params.catalog, survey_id)
             propagated[survey_id] = propagate_survey(
-                PropagateParams(catalog=params.catalog, survey=survey_id, batch_size=params.batch_size)
+                PropagateParams(
+                    catalog=params.catalog, survey=survey_id, batch_size=params.batch_size
+                )
             )
             stage_one[survey_id] = score_propagation_task(params.catalog, survey_id)
     evaluation: dict[str, Any] | None = None

@@ -84,7 +84,9 @@ _active_clients: list[tuple[Client, ClusterPlan]] = []
 
 
 @contextmanager
-def dask_client(scheduler_address: str | None = None, n_workers: int | None = None) -> Iterator[Client]:
+def dask_client(
+    scheduler_address: str | None = None, n_workers: int | None = None
+) -> Iterator[Client]:
     """A Dask client for the planned cluster; nested calls (sub-flows) reuse the outer one."""
     if _active_clients:
         yield _active_clients[-1][0]

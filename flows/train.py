@@ -40,7 +40,9 @@ def _train_cache_key(context: Any, parameters: dict[str, Any]) -> str:
     retry_delay_seconds=exponential_backoff(backoff_factor=5),
     retry_condition_fn=is_transient,
 )
-def train_task(catalog_path: str, out_dir: str, dataset_hash: str, config_json: str) -> dict[str, Any]:
+def train_task(
+    catalog_path: str, out_dir: str, dataset_hash: str, config_json: str
+) -> dict[str, Any]:
     """Train (resuming from ``out_dir/last.pt`` when present) and return the checkpoints."""
     from plas.config import TrainConfig
     from plas.segment.catalog_data import training_data
@@ -50,7 +52,10 @@ def train_task(catalog_path: str, out_dir: str, dataset_hash: str, config_json: 
     config = TrainConfig.model_validate_json(config_json)
     data = training_data(load_catalog(catalog_path))
     result = train(
-        data, config, out_dir, resume=True,
+        data,
+        config,
+        out_dir,
+        resume=True,
         on_epoch_end=lambda record: logger.info(record.log_line(config.epochs)),
     )
     return {

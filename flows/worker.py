@@ -46,7 +46,9 @@ def plugin_name(engine: EngineConfig) -> str:
 class EncoderPlugin(WorkerPlugin):
     """Builds the engine's encoder once per worker (and per engine configuration)."""
 
-    def __init__(self, engine: EngineConfig, torch_threads: int | None = None, device: str = "auto"):
+    def __init__(
+        self, engine: EngineConfig, torch_threads: int | None = None, device: str = "auto"
+    ):
         self.engine = engine
         self.torch_threads = torch_threads
         self.requested_device = device
@@ -87,8 +89,6 @@ def _plugin(shard: Shard) -> EncoderPlugin:
         plugin.setup(get_worker())
         plugins[shard.plugin_name] = plugin
     return plugin
-
-
 
 
 def propagate_shard(shard: Shard) -> list[ImageOutcome]:

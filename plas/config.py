@@ -167,15 +167,18 @@ class EncoderTrainConfig(Strict):
     EilatMixx tiles at half resolution; SSN itself trains 500k iterations on a GPU."""
 
     labels: Literal["dense", "points"] = Field(
-        "dense", description="'dense': dense masks; 'points': only sparse points, scored at "
-        "points held out of the assignment"
+        "dense",
+        description="'dense': dense masks; 'points': only sparse points, scored at "
+        "points held out of the assignment",
     )
     scale: float = Field(0.5, gt=0, le=1, description="images are resized by this first")
     crop_size: int = Field(128, ge=16, description="square random crop side (scaled pixels)")
     batch_size: int = Field(4, ge=1, description="crops per iteration")
     iterations: int = Field(
-        150, ge=1, description="optimiser steps; 150 of 4 crops of 128 px take about 5 minutes "
-        "of one CPU core (2.1 s each)"
+        150,
+        ge=1,
+        description="optimiser steps; 150 of 4 crops of 128 px take about 5 minutes "
+        "of one CPU core (2.1 s each)",
     )
     learning_rate: float = Field(
         3e-4, gt=0, description="Adam; SSN uses 1e-4 over 500k steps, a short refinement needs more"
@@ -186,8 +189,11 @@ class EncoderTrainConfig(Strict):
         0.1, ge=0, description="weight of the compactness loss against label reconstruction"
     )
     held_out_fraction: float = Field(
-        0.5, gt=0, le=0.5, description="points only: share of a crop's points held out; "
-        "floor(1 / share) disjoint parts are held out in turn (0.5: each half from the other)"
+        0.5,
+        gt=0,
+        le=0.5,
+        description="points only: share of a crop's points held out; "
+        "floor(1 / share) disjoint parts are held out in turn (0.5: each half from the other)",
     )
     monitor_crops: int = Field(
         16, ge=1, description="fixed crops whose loss is reported before and after training"

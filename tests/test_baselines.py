@@ -82,7 +82,10 @@ def test_multilevel_recovers_flat_colour_regions_better_than_nearest_point() -> 
     nearest = nearest_point(image, points)
     assert accuracy(mode.mask, truth) > 0.98
     assert accuracy(join.mask, truth) > 0.93
-    assert accuracy(nearest.mask, truth) < min(accuracy(mode.mask, truth), accuracy(join.mask, truth)) - 0.05
+    assert (
+        accuracy(nearest.mask, truth)
+        < min(accuracy(mode.mask, truth), accuracy(join.mask, truth)) - 0.05
+    )
     for result in (mode, join):
         assert result.mask.dtype == np.uint8 and result.mask.shape == truth.shape
         assert result.agreement.max() <= MultilevelConfig().levels
@@ -115,7 +118,9 @@ def test_nearest_point_equals_a_hand_computed_voronoi() -> None:
     )
     result = nearest_point(np.zeros((height, width, 3), np.uint8), points)
     rows, cols = np.mgrid[:height, :width]
-    squared = (rows[None] - points.rows[:, None, None]) ** 2 + (cols[None] - points.cols[:, None, None]) ** 2
+    squared = (rows[None] - points.rows[:, None, None]) ** 2 + (
+        cols[None] - points.cols[:, None, None]
+    ) ** 2
     ordered = np.sort(squared, axis=0)
     unambiguous = ordered[0] < ordered[1]  # skip pixels equidistant from two points
     expected = points.classes[squared.argmin(axis=0)]
@@ -162,7 +167,9 @@ def test_feature_nearest_neighbour_separates_distinct_colours(encoder) -> None:
     from plas.baselines.feature_nn import feature_nearest_neighbour
 
     truth = np.repeat(np.repeat(np.arange(3, dtype=np.uint8), 30)[None, :], 60, axis=0)  # [60, 90]
-    one_each = Points(rows=np.array([30, 30, 30]), cols=np.array([15, 45, 75]), classes=np.array([0, 1, 2]))
+    one_each = Points(
+        rows=np.array([30, 30, 30]), cols=np.array([15, 45, 75]), classes=np.array([0, 1, 2])
+    )
     result = feature_nearest_neighbour(PALETTE[truth], one_each, encoder=encoder)
     interior = np.zeros(truth.shape, bool)
     interior[3:-3, 3:-3] = True
@@ -171,7 +178,15 @@ def test_feature_nearest_neighbour_separates_distinct_colours(encoder) -> None:
     assert np.array_equal(result.mask[interior], truth[interior])
     assert np.array_equal(result.segments[0][interior], truth[interior])  # point i <-> region i
     image, blobs = blob_scene()
-    assert accuracy(feature_nearest_neighbour(image, sample_points(blobs, 30, seed=0), encoder=encoder).mask, blobs) > 0.95
+    assert (
+        accuracy(
+            feature_nearest_neighbour(
+                image, sample_points(blobs, 30, seed=0), encoder=encoder
+            ).mask,
+            blobs,
+        )
+        > 0.95
+    )
 
 
 def test_feature_xy_nearest_neighbour_tells_same_coloured_regions_apart(encoder) -> None:

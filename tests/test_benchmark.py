@@ -33,11 +33,15 @@ def eilat_tiles(eilat_dir: Path, count: int = 3) -> BenchmarkData:
     images, masks = [], []
     for name in names:
         image, mask = downscale_pair(
-            read_image(eilat_dir / "images" / name), read_index_mask(eilat_dir / "labels" / name), SIDE
+            read_image(eilat_dir / "images" / name),
+            read_index_mask(eilat_dir / "labels" / name),
+            SIDE,
         )
         images.append(image)
         masks.append(mask)
-    return BenchmarkData(images, masks, names, read_labelset(eilat_dir / "legend.txt", "index_names"))
+    return BenchmarkData(
+        images, masks, names, read_labelset(eilat_dir / "legend.txt", "index_names")
+    )
 
 
 def test_downscale_keeps_labels_and_aspect(eilat_dir: Path) -> None:
@@ -51,7 +55,10 @@ def test_benchmark_writes_table_plot_and_grid(eilat_dir: Path, tmp_path: Path) -
     data = eilat_tiles(eilat_dir)
     methods = ["nearest", "coralseg", "fast-multilevel", "feature-nn", "plas-single"]
     result = run_benchmark(
-        data, methods=methods, points_per_image=[10, 50], grid_images=2,
+        data,
+        methods=methods,
+        points_per_image=[10, 50],
+        grid_images=2,
         registry=MethodRegistry(propagation=QUICK_ENGINE),
     )
     table = result.table
@@ -81,7 +88,9 @@ def test_benchmark_writes_table_plot_and_grid(eilat_dir: Path, tmp_path: Path) -
 def test_every_method_sees_the_same_points(eilat_dir: Path) -> None:
     data = eilat_tiles(eilat_dir, 2)
     first = run_benchmark(data, methods=["nearest"], points_per_image=[25], grid_images=1)
-    second = run_benchmark(data, methods=["nearest", "coralseg"], points_per_image=[25], grid_images=1)
+    second = run_benchmark(
+        data, methods=["nearest", "coralseg"], points_per_image=[25], grid_images=1
+    )
     assert first.table.loc[0, "miou"] == second.table.loc[0, "miou"]
     assert first.grid_rows[0].points == second.grid_rows[0].points
     # The benchmark draws what `plas sample-points --seed 0` draws from the same mask.
@@ -94,7 +103,9 @@ def test_benchmark_refuses_unknown_methods_and_mismatched_data(eilat_dir: Path) 
         run_benchmark(data, methods=["magic"])
     with pytest.raises(ValueError, match="differ in size"):
         BenchmarkData([data.images[0]], [data.masks[0][:50]], ["x"], data.labelset)
-    assert "PA" in table_markdown(run_benchmark(data, methods=["nearest"], points_per_image=[5]).table, data.labelset)
+    assert "PA" in table_markdown(
+        run_benchmark(data, methods=["nearest"], points_per_image=[5]).table, data.labelset
+    )
 
 
 def test_cli_benchmark_on_folders(eilat_dir: Path, tmp_path: Path, capsys) -> None:
@@ -122,7 +133,9 @@ def test_cli_benchmark_on_a_catalog_demo_survey(tmp_path: Path) -> None:
         "masks": {"format": "index_png", "path": str(folder / "masks")},
     }  # fmt: skip
     catalog = tmp_path / "catalog.yaml"
-    catalog.write_text(yaml.safe_dump({"storage": {"root": str(tmp_path / "var")}, "surveys": [survey]}))
+    catalog.write_text(
+        yaml.safe_dump({"storage": {"root": str(tmp_path / "var")}, "surveys": [survey]})
+    )
     out = tmp_path / "bench"
     assert main(["benchmark", str(catalog), "--methods", "nearest", "--points", "20", "--max-side", "96",
                  "--out", str(out)]) == 0  # fmt: skip

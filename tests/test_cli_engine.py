@@ -221,9 +221,7 @@ def test_propagate_uses_the_weights_file_like_the_library_does(
     labelset = read_labelset(survey / "labelset.txt", "index_names")
     table, _ = read_coralnet_points(survey / "points.csv", labelset)
     points = points_by_image(table)
-    config = PropagationConfig(
-        engine=EngineConfig(weights=weights, max_side=100), ensemble=False
-    )
+    config = PropagationConfig(engine=EngineConfig(weights=weights, max_side=100), ensemble=False)
     default = PropagationConfig(engine=EngineConfig(max_side=100), ensemble=False)
     images = [read_image(survey / "images" / name) for name in TILES]
     # One engine call for both tiles, as the command makes: with these weights the bf16 encoder's

@@ -28,12 +28,20 @@ def test_deployment_run_on_a_real_server(tmp_path, suim_dir):
     with PrefectHarness(home=tmp_path / "prefect-home", logs=tmp_path / "logs") as prefect:
         prefect.start_server(cwd=tmp_path)
         prefect.cli(["work-pool", "create", "plas-process", "--type", "process"], cwd=repo)
-        deployed = prefect.cli(["--no-prompt", "deploy", "--all", "--prefect-file", "deploy/prefect.yaml"], cwd=repo)
-        for name in ("reprocess-archive/nightly", "reprocess-archive/bulk-dataset", "train-and-evaluate/train-evaluate"):
+        deployed = prefect.cli(
+            ["--no-prompt", "deploy", "--all", "--prefect-file", "deploy/prefect.yaml"], cwd=repo
+        )
+        for name in (
+            "reprocess-archive/nightly",
+            "reprocess-archive/bulk-dataset",
+            "train-and-evaluate/train-evaluate",
+        ):
             assert name in deployed
         worker = prefect.start_worker("plas-process", cwd=repo)
         params = json.dumps({"params": {"catalog": str(catalog), "train": False}})
-        created = prefect.cli(["deployment", "run", "reprocess-archive/bulk-dataset", "--params", params], cwd=repo)
+        created = prefect.cli(
+            ["deployment", "run", "reprocess-archive/bulk-dataset", "--params", params], cwd=repo
+        )
         flow_run_id = re.search(r"UUID: ([0-9a-f-]{36})", created).group(1)
         run = prefect.wait_for_flow_run(flow_run_id, timeout_s=400)
         assert run["state"]["type"] == "COMPLETED", (
@@ -53,4 +61,6 @@ def test_deployment_run_on_a_real_server(tmp_path, suim_dir):
     for image in images.itertuples(index=False):
         mask, agreement = store.read(SURVEY, image.image_id)
         assert mask.shape == (image.height, image.width) and agreement.shape == mask.shape
-    assert sorted(store.index(kind="propagated", survey=SURVEY)["image_id"]) == sorted(images["image_id"])
+    assert sorted(store.index(kind="propagated", survey=SURVEY)["image_id"]) == sorted(
+        images["image_id"]
+    )

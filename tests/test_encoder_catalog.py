@@ -89,8 +89,9 @@ def test_points_run_reads_no_mask_and_reruns_from_cache(
 def test_dense_run_reads_the_ground_truth_layer(catalog_path: Path, tmp_path: Path) -> None:
     """The same check sees mask reads when there are some (so the points test can fail)."""
     catalog = load_catalog(catalog_path)
-    config = EncoderTrainConfig(labels="dense", iterations=1, crop_size=48, batch_size=2,
-                                monitor_crops=2, device="cpu")
+    config = EncoderTrainConfig(
+        labels="dense", iterations=1, crop_size=48, batch_size=2, monitor_crops=2, device="cpu"
+    )
     opened = opened_during(lambda: train_encoder(catalog, None, tmp_path / "dense.pt", config))
     assert any("ground_truth" in p for p in opened)
     images = encoder_images(catalog, ["demo"], "dense")
@@ -99,18 +100,43 @@ def test_dense_run_reads_the_ground_truth_layer(catalog_path: Path, tmp_path: Pa
 
 def test_trained_weights_round_trip_into_plas_propagate(catalog_path: Path, tmp_path: Path) -> None:
     weights = tmp_path / "encoder.pt"
-    assert main(["train-encoder", str(catalog_path), "--labels", "dense", "--out", str(weights),
-                 "--learning-rate", "1e-3", *QUICK]) == 0
+    assert (
+        main(
+            [
+                "train-encoder",
+                str(catalog_path),
+                "--labels",
+                "dense",
+                "--out",
+                str(weights),
+                "--learning-rate",
+                "1e-3",
+                *QUICK,
+            ]
+        )
+        == 0
+    )
     demo = catalog_path.parent / "demo"
-    common = ["propagate", "--images", str(demo / "images"), "--points", str(demo / "points.csv"),
-              "--labelset", str(demo / "labelset.csv"), "--single", "--max-side", "160"]
+    common = [
+        "propagate",
+        "--images",
+        str(demo / "images"),
+        "--points",
+        str(demo / "points.csv"),
+        "--labelset",
+        str(demo / "labelset.csv"),
+        "--single",
+        "--max-side",
+        "160",
+    ]
     assert main([*common, "--out", str(tmp_path / "random")]) == 0
     assert main([*common, "--out", str(tmp_path / "trained"), "--weights", str(weights)]) == 0
     names = sorted(p.name for p in (tmp_path / "random").glob("*.png"))
     assert len(names) == 6
     differing = sum(
-        not np.array_equal(read_index_mask(tmp_path / "random" / n),
-                           read_index_mask(tmp_path / "trained" / n))
+        not np.array_equal(
+            read_index_mask(tmp_path / "random" / n), read_index_mask(tmp_path / "trained" / n)
+        )
         for n in names
     )
     assert differing >= 1

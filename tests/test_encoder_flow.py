@@ -9,9 +9,10 @@ from pathlib import Path
 import pytest
 import yaml
 
-from plas_flows.params import TrainEncoderParams
 from plas.catalog import load_catalog
 from plas.ingest import ingest_catalog
+from plas_flows.params import TrainEncoderParams
+
 REPO = Path(__file__).resolve().parents[1]
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -31,7 +32,9 @@ dataset:
 
 def test_deployment_names_the_flow_with_valid_parameters() -> None:
     spec = yaml.safe_load((REPO / "deploy" / "prefect.yaml").read_text())
-    deployment = next(d for d in spec["deployments"] if d["entrypoint"].startswith("flows/encoder.py"))
+    deployment = next(
+        d for d in spec["deployments"] if d["entrypoint"].startswith("flows/encoder.py")
+    )
     path, name = deployment["entrypoint"].split(":")
     module = path.removesuffix(".py").replace("/", ".")
     flow = getattr(importlib.import_module(module), name)
@@ -50,8 +53,14 @@ def test_second_flow_run_is_a_task_cache_hit(tmp_path: Path) -> None:
     ingest_catalog(load_catalog(path))
     params = TrainEncoderParams(
         catalog=str(path),
-        config={"labels": "points", "iterations": 2, "crop_size": 48, "batch_size": 2,
-                "monitor_crops": 2, "device": "cpu"},
+        config={
+            "labels": "points",
+            "iterations": 2,
+            "crop_size": 48,
+            "batch_size": 2,
+            "monitor_crops": 2,
+            "device": "cpu",
+        },
     )
     with prefect_test_harness(server_startup_timeout=180):
         first = train_encoder(params)

@@ -31,7 +31,9 @@ def tiny_features(seed: int = 0, batch: int = 2) -> torch.Tensor:
     """X, Y of the tiny grid and 3 random feature channels: float64 [B, 24, 5]."""
     generator = torch.Generator().manual_seed(seed)
     xy = pixel_xy(GRID, "cpu").double()
-    features = torch.rand(batch, GRID.height * GRID.width, 3, generator=generator, dtype=torch.float64)
+    features = torch.rand(
+        batch, GRID.height * GRID.width, 3, generator=generator, dtype=torch.float64
+    )
     return torch.cat((xy.expand(batch, -1, -1), features), dim=2)
 
 
@@ -56,10 +58,12 @@ def reference_superpixels(features: np.ndarray, iterations: int) -> tuple[np.nda
         distance = ((features[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)
         weights = np.exp(-(distance - distance.min(axis=1, keepdims=True)))
         assignment = weights / weights.sum(axis=1, keepdims=True)
-        centres = np.stack([
-            (assignment[:, k, None] * features).sum(axis=0) / assignment[:, k].sum()
-            for k in range(GRID.num_cells)
-        ])
+        centres = np.stack(
+            [
+                (assignment[:, k, None] * features).sum(axis=0) / assignment[:, k].sum()
+                for k in range(GRID.num_cells)
+            ]
+        )
     return assignment, centres
 
 
@@ -117,12 +121,13 @@ def test_gradient_of_the_ssn_loss_matches_finite_differences(labels: str) -> Non
     def loss(pixel_features: torch.Tensor) -> torch.Tensor:
         features = torch.cat((xy, pixel_features), dim=2)
         superpixels = soft_superpixels(features, GRID, iterations=2)
-        return (label_loss(superpixels.assignment, classes, source, target)
-                + 0.5 * compactness_loss(features, superpixels))
+        return label_loss(superpixels.assignment, classes, source, target) + 0.5 * compactness_loss(
+            features, superpixels
+        )
 
     pixel_features = tiny_features(seed=2)[:, :, 2:].clone().requires_grad_(True)
     assert torch.autograd.gradcheck(loss, (pixel_features,), eps=1e-6, atol=1e-6)
-    gradient, = torch.autograd.grad(loss(pixel_features), pixel_features)
+    (gradient,) = torch.autograd.grad(loss(pixel_features), pixel_features)
     assert gradient.abs().sum() > 0
 
 
@@ -151,8 +156,10 @@ def test_point_crops_split_input_from_held_out_afresh_each_iteration() -> None:
     assert torch.equal(again.target, first.target) and torch.equal(again.images, first.images)
     later = draw_batch([sample], 32, 3, 0.25, seed=5, iteration=2)
     assert not torch.equal(later.target, first.target)
-    dense = EncoderSample(np.zeros((40, 60, 3), np.uint8), np.where(rng.random((40, 60)) < 0.1,
-                                                                    IGNORE, 1).astype(np.uint8))
+    dense = EncoderSample(
+        np.zeros((40, 60, 3), np.uint8),
+        np.where(rng.random((40, 60)) < 0.1, IGNORE, 1).astype(np.uint8),
+    )
     whole = draw_batch([dense], 32, 2, 0.25, seed=5, iteration=1)
     assert whole.source.shape == (1, 2, 32 * 32)
     assert torch.equal(whole.source[0], whole.classes != IGNORE)
@@ -202,9 +209,21 @@ def test_benchmark_weights_reach_the_ssn_and_plas_rows(eilat_dir: Path, tmp_path
         mask.resize((138, 92), Image.Resampling.NEAREST).save(tmp_path / "masks" / name)
     weights = tmp_path / "other-seed.pt"
     torch.save(build_encoder(EngineConfig(seed=7)).state_dict(), weights)
-    args = ["benchmark", "--images", str(tmp_path / "images"), "--masks", str(tmp_path / "masks"),
-            "--labelset", str(eilat_dir / "legend.txt"), "--methods", "ssn,plas-single,nearest",
-            "--points", "25", "--grid-images", "0"]
+    args = [
+        "benchmark",
+        "--images",
+        str(tmp_path / "images"),
+        "--masks",
+        str(tmp_path / "masks"),
+        "--labelset",
+        str(eilat_dir / "legend.txt"),
+        "--methods",
+        "ssn,plas-single,nearest",
+        "--points",
+        "25",
+        "--grid-images",
+        "0",
+    ]
     assert main([*args, "--out", str(tmp_path / "random")]) == 0
     assert main([*args, "--out", str(tmp_path / "weights"), "--weights", str(weights)]) == 0
     random, loaded = (

@@ -26,8 +26,16 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 TILES = ("1v6kubz3rj00.png", "1v6kubz3rj01.png", "LFT_0178.JPG01.png")
 # 138 x 92 tiles, 48-pixel crops, 9 superpixels: an iteration takes a fraction of a second.
-TINY = dict(scale=0.1, crop_size=48, batch_size=2, num_superpixels=9, ssn_iterations=3,
-            monitor_crops=4, device="cpu", seed=3)
+TINY = dict(
+    scale=0.1,
+    crop_size=48,
+    batch_size=2,
+    num_superpixels=9,
+    ssn_iterations=3,
+    monitor_crops=4,
+    device="cpu",
+    seed=3,
+)
 
 CHILD = textwrap.dedent(
     """
@@ -50,7 +58,9 @@ CHILD = textwrap.dedent(
 
 def dense_samples(eilat_dir: Path) -> list[EncoderSample]:
     return [
-        EncoderSample(read_image(eilat_dir / "images" / n), read_index_mask(eilat_dir / "labels" / n), n)
+        EncoderSample(
+            read_image(eilat_dir / "images" / n), read_index_mask(eilat_dir / "labels" / n), n
+        )
         for n in TILES
     ]
 
@@ -59,8 +69,17 @@ def test_killed_training_resumes_from_its_checkpoint(eilat_dir: Path, tmp_path: 
     config = EncoderTrainConfig(iterations=1000, checkpoint_interval=3, **TINY)
     checkpoint = tmp_path / "encoder.last.pt"
     process = subprocess.Popen(
-        [sys.executable, "-c", CHILD, str(eilat_dir), str(tmp_path), config.model_dump_json(), *TILES],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        [
+            sys.executable,
+            "-c",
+            CHILD,
+            str(eilat_dir),
+            str(tmp_path),
+            config.model_dump_json(),
+            *TILES,
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
         env={**os.environ, "OMP_NUM_THREADS": "1"},
     )
     try:
@@ -74,8 +93,9 @@ def test_killed_training_resumes_from_its_checkpoint(eilat_dir: Path, tmp_path: 
     assert not (tmp_path / "encoder.pt").exists()
 
     finish = killed_at + 2
-    result = fit_encoder(dense_samples(eilat_dir),
-                         config.model_copy(update={"iterations": finish}), tmp_path)
+    result = fit_encoder(
+        dense_samples(eilat_dir), config.model_copy(update={"iterations": finish}), tmp_path
+    )
     assert result.resumed_from_iteration == killed_at and not result.cache_hit
     assert [r.iteration for r in result.history] == list(range(1, finish + 1))
     # The weights are a plain encoder state dict the engine loads, with a card beside them.
@@ -122,8 +142,9 @@ def test_rerun_with_the_same_inputs_is_a_cache_hit(eilat_dir: Path, tmp_path: Pa
     assert again.cache_key == first.cache_key
     assert all(torch.equal(again.state_dict[k], v) for k, v in first.state_dict.items())
     # Other settings, other data or another starting encoder are not the same training.
-    other = fit_encoder(samples, config.model_copy(update={"learning_rate": 2e-4}),
-                        tmp_path / "other")
+    other = fit_encoder(
+        samples, config.model_copy(update={"learning_rate": 2e-4}), tmp_path / "other"
+    )
     assert not other.cache_hit and other.cache_key != first.cache_key
     fewer = fit_encoder(samples[:2], config, tmp_path / "fewer")
     assert fewer.cache_key != first.cache_key
@@ -142,8 +163,14 @@ def test_refuses_to_resume_with_other_settings(eilat_dir: Path, tmp_path: Path) 
 
 
 def test_short_dense_training_lowers_the_loss(eilat_dir: Path) -> None:
-    settings = {**TINY, "scale": 0.25, "crop_size": 64, "num_superpixels": 16,
-                "monitor_crops": 8, "learning_rate": 1e-3}
+    settings = {
+        **TINY,
+        "scale": 0.25,
+        "crop_size": 64,
+        "num_superpixels": 16,
+        "monitor_crops": 8,
+        "learning_rate": 1e-3,
+    }
     result = fit_encoder(dense_samples(eilat_dir), EncoderTrainConfig(iterations=30, **settings))
     assert result.weights is None and len(result.history) == 30
     assert result.monitor_loss_after < result.monitor_loss_before

@@ -73,9 +73,7 @@ def test_ensemble_on_real_tiles_clears_the_floor_and_beats_trivial_baselines(
     images = [image for image, _ in tiles for _ in DRAWS]
     truths = [mask for _, mask in tiles for _ in DRAWS]
     points = [
-        sample_points(mask, POINTS_PER_IMAGE, seed=seed)
-        for _, mask in tiles
-        for seed in DRAWS
+        sample_points(mask, POINTS_PER_IMAGE, seed=seed) for _, mask in tiles for seed in DRAWS
     ]
     results = propagate(images, points, batch_size=len(tiles))
     masks = [result.mask for result in results]

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from plas.config import EngineConfig, MemberConfig
+from plas.config import EngineConfig
 from plas.engine.superpixels import _Adam, _Plateau, loss_and_gradient
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -32,9 +32,14 @@ def _direct(features, point_features, classes, centres, sx, st, lam):
     q_t = ((point_features[:, None, 2:] - centres[None, :, 2:]) ** 2).sum(-1)
     mu_q = torch.softmax(-q_xy / (2 * sx**2) - q_t / (2 * st**2), dim=1)
     q = len(classes)
-    conflict = sum(
-        float(classes[a] != classes[b]) * (mu_q[a] @ mu_q[b]) for a in range(q) for b in range(q)
-    ) / q**2
+    conflict = (
+        sum(
+            float(classes[a] != classes[b]) * (mu_q[a] @ mu_q[b])
+            for a in range(q)
+            for b in range(q)
+        )
+        / q**2
+    )
     return distortion + lam * conflict, distortion, conflict
 
 
@@ -79,20 +84,38 @@ def test_conflict_ignores_padding_and_same_class_pairs():
     same = torch.zeros(1, 6, 6)  # four real points of one class, two padding rows
     padded = torch.cat((points, torch.rand(2, points.shape[1])))[None]
     _, _, conflict, _ = loss_and_gradient(
-        features[None], padded, same, torch.tensor([4]), centres[None],
-        torch.tensor([0.6]), torch.tensor([0.5]), torch.tensor([1000.0]),
+        features[None],
+        padded,
+        same,
+        torch.tensor([4]),
+        centres[None],
+        torch.tensor([0.6]),
+        torch.tensor([0.5]),
+        torch.tensor([1000.0]),
     )
     assert conflict.item() == 0.0
     # The padded problem's conflict equals the unpadded one's.
     mixed = torch.zeros(1, 6, 6)
     mixed[0, :4, :4] = (classes[:4, None] != classes[None, :4]).double()
     _, _, padded_conflict, _ = loss_and_gradient(
-        features[None], padded, mixed, torch.tensor([4]), centres[None],
-        torch.tensor([0.6]), torch.tensor([0.5]), torch.tensor([1000.0]),
+        features[None],
+        padded,
+        mixed,
+        torch.tensor([4]),
+        centres[None],
+        torch.tensor([0.6]),
+        torch.tensor([0.5]),
+        torch.tensor([1000.0]),
     )
     _, _, want, _ = loss_and_gradient(
-        features[None], points[None, :4], mixed[:, :4, :4], torch.tensor([4]), centres[None],
-        torch.tensor([0.6]), torch.tensor([0.5]), torch.tensor([1000.0]),
+        features[None],
+        points[None, :4],
+        mixed[:, :4, :4],
+        torch.tensor([4]),
+        centres[None],
+        torch.tensor([0.6]),
+        torch.tensor([0.5]),
+        torch.tensor([1000.0]),
     )
     assert padded_conflict.item() == pytest.approx(want.item(), rel=1e-12)
 
@@ -122,7 +145,9 @@ def test_plateau_matches_torch_scheduler_and_stops_below_threshold():
     param = torch.zeros(1, requires_grad=True)
     optimiser = torch.optim.Adam([param], lr=config.learning_rate)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
-        optimiser, factor=config.plateau_factor, patience=config.plateau_patience,
+        optimiser,
+        factor=config.plateau_factor,
+        patience=config.plateau_patience,
         min_lr=config.min_learning_rate,
     )
     for value in losses:

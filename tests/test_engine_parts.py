@@ -58,9 +58,11 @@ def test_lab_matches_skimage_inside_and_outside_the_unit_range():
 
 def test_each_channel_is_standardised_by_its_own_std():
     rng = np.random.default_rng(0)
-    image = np.stack(
-        [rng.normal(100, s, (20, 30)) for s in (5, 20, 40)], axis=-1
-    ).clip(0, 255).astype(np.uint8)
+    image = (
+        np.stack([rng.normal(100, s, (20, 30)) for s in (5, 20, 40)], axis=-1)
+        .clip(0, 255)
+        .astype(np.uint8)
+    )
     out = standardise(torch.from_numpy(image).permute(2, 0, 1)[None])[0]
     np.testing.assert_allclose(out.mean(dim=(1, 2)).numpy(), 0, atol=1e-5)
     # The authors divide by the red channel's std for all three: green and blue would be 4x, 8x.
@@ -69,8 +71,15 @@ def test_each_channel_is_standardised_by_its_own_std():
 
 @pytest.mark.parametrize(
     ("shape", "grid_shape"),
-    [((460, 690), (8, 12)), ((480, 640), (8, 11)), ((500, 500), (10, 10)), ((690, 460), (12, 8)),
-     ((8, 12), (8, 12)), ((3, 100), (1, 57)), ((1, 1), (1, 1))],
+    [
+        ((460, 690), (8, 12)),
+        ((480, 640), (8, 11)),
+        ((500, 500), (10, 10)),
+        ((690, 460), (12, 8)),
+        ((8, 12), (8, 12)),
+        ((3, 100), (1, 57)),
+        ((1, 1), (1, 1)),
+    ],
 )
 def test_grid_follows_aspect_ratio_and_agrees_with_scaling_and_centres(shape, grid_shape):
     grid = grid_for(*shape, 100)
@@ -84,8 +93,8 @@ def test_grid_follows_aspect_ratio_and_agrees_with_scaling_and_centres(shape, gr
     assert torch.bincount(cells, minlength=grid.num_cells).min() >= 1
     # Each centre is its cell's mean X: one X unit per cell, the scaling the losses use.
     torch.testing.assert_close(
-        centres[0, :, 0], torch.zeros(grid.num_cells).index_add_(0, cells, xy[:, 0])
-        / torch.bincount(cells).float()
+        centres[0, :, 0],
+        torch.zeros(grid.num_cells).index_add_(0, cells, xy[:, 0]) / torch.bincount(cells).float(),
     )
 
 
@@ -118,7 +127,9 @@ def test_weights_load_plain_prefixed_and_wrapped(tmp_path):
     layouts = {
         "plain.pth": state,
         "prefixed.pth": {f"CNN.{k}": v for k, v in state.items()},
-        "authors.pth": {"net": {**{f"CNN.{k}": v for k, v in state.items()}, "other.w": torch.ones(1)}},
+        "authors.pth": {
+            "net": {**{f"CNN.{k}": v for k, v in state.items()}, "other.w": torch.ones(1)}
+        },
     }
     xylab = torch.rand(1, 5, 9, 11)
     with torch.inference_mode():
@@ -136,7 +147,9 @@ def test_mismatched_weights_are_a_clear_error(tmp_path):
     broken.pop("conv7_relu_layer.conv.weight")
     broken["head.weight"] = torch.zeros(1)
     torch.save(broken, tmp_path / "broken.pth")
-    with pytest.raises(ValueError, match=r"broken.pth.*missing keys \['conv7_relu_layer.conv.weight'\]"):
+    with pytest.raises(
+        ValueError, match=r"broken.pth.*missing keys \['conv7_relu_layer.conv.weight'\]"
+    ):
         build_encoder(EngineConfig(weights=tmp_path / "broken.pth"))
     torch.save(state, tmp_path / "narrow.pth")
     with pytest.raises(ValueError, match="conv7_relu_layer.conv.weight has shape"):
@@ -192,7 +205,6 @@ def test_best_iterate_is_a_copy_not_the_last_step():
     assert not torch.equal(moving[0], start)
 
 
-
 def test_final_iterate_competes_for_the_lowest_loss():
     # One step: the loop evaluates only the start; the iterate after the update is scored on one
     # more draw and, being better, is returned (a selection among evaluated iterates only would
@@ -201,6 +213,7 @@ def test_final_iterate_competes_for_the_lowest_loss():
     best, start = _optimise(PAPER_ENSEMBLE[:1], engine=one_step)
     assert not torch.equal(best[0], start)
     assert (best[0] - start).abs().max() <= 0.01 + 1e-6  # one Adam step of size lr
+
 
 def test_a_point_at_the_origin_counts_in_the_conflict_loss():
     grid = grid_for(10, 10, 4)
@@ -211,8 +224,14 @@ def test_a_point_at_the_origin_counts_in_the_conflict_loss():
     centres = initial_centres(xy, features, grid)
     pixel = torch.cat((xy, features[0]), dim=1)[None]
     _, _, conflict, _ = loss_and_gradient(
-        pixel, torch.cat((points.xy, points.features), -1), points.conflicts, points.counts,
-        centres, torch.tensor([0.6]), torch.tensor([0.5]), torch.tensor([1.0]),
+        pixel,
+        torch.cat((points.xy, points.features), -1),
+        points.conflicts,
+        points.counts,
+        centres,
+        torch.tensor([0.6]),
+        torch.tensor([0.5]),
+        torch.tensor([1.0]),
     )
     assert conflict.item() > 0.1  # the released code dropped (0, 0): no pair, conflict 0
 
@@ -275,7 +294,6 @@ def test_segment_means_at_full_and_processing_resolution():
         torch.testing.assert_close(up[s], nearest[segments == s].mean(0))
 
 
-
 def test_segment_centroids_are_mean_positions_in_cell_units():
     grid = grid_for(6, 8, 4)
     segments = torch.randint(0, 3, (6 * 8,))
@@ -334,7 +352,9 @@ def test_survey_rule_names_a_class_no_point_of_the_image_hit():
     named = segment_classes(segments, points, classes, source, member, engine, classifier)
     assert named.tolist() == [0, 2, 1]
     silent = engine.model_copy(update={"survey_weight": 0.0})
-    assert segment_classes(segments, points, classes, source, member, silent, classifier).tolist() == [0, 0, 1]
+    assert segment_classes(
+        segments, points, classes, source, member, silent, classifier
+    ).tolist() == [0, 0, 1]
 
 
 def test_survey_classifier_round_trips_through_plain_arrays():
@@ -353,6 +373,7 @@ def test_survey_classifier_round_trips_through_plain_arrays():
 def test_survey_classifier_refuses_a_single_class():
     with pytest.raises(ValueError, match="two classes"):
         fit_survey_classifier(np.zeros((5, 2), np.float32), np.zeros(5, np.int64), 3)
+
 
 # --- connectivity -------------------------------------------------------------------------
 

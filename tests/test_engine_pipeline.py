@@ -98,8 +98,18 @@ def test_images_of_one_batch_draw_their_own_pixels(encoder):
 def test_seed_changes_the_superpixels(encoder):
     truth = regions(40, 60)
     image, points = synthetic(truth), sampled(truth, 30)
-    first = plas.propagate(image, points, PropagationConfig(engine=QUICK.model_copy(update={"seed": 1})), encoder=encoder)
-    second = plas.propagate(image, points, PropagationConfig(engine=QUICK.model_copy(update={"seed": 2})), encoder=encoder)
+    first = plas.propagate(
+        image,
+        points,
+        PropagationConfig(engine=QUICK.model_copy(update={"seed": 1})),
+        encoder=encoder,
+    )
+    second = plas.propagate(
+        image,
+        points,
+        PropagationConfig(engine=QUICK.model_copy(update={"seed": 2})),
+        encoder=encoder,
+    )
     assert not np.array_equal(first.segments, second.segments)
 
 
@@ -131,7 +141,9 @@ def test_border_points_are_kept_including_the_origin(encoder):
 def test_one_class_image_is_that_class_everywhere(encoder):
     truth = regions()
     points = Points(np.array([3, 30, 50]), np.array([4, 60, 10]), np.array([7, 7, 7]))
-    result = plas.propagate(synthetic(truth), points, PropagationConfig(engine=QUICK), encoder=encoder)
+    result = plas.propagate(
+        synthetic(truth), points, PropagationConfig(engine=QUICK), encoder=encoder
+    )
     assert (result.mask == 7).all() and (result.agreement == 3).all()
 
 

@@ -31,10 +31,16 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def cluster():
-    with LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-        env={"OMP_NUM_THREADS": "1"},
-    ) as local, Client(local) as client:
+    with (
+        LocalCluster(
+            n_workers=2,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            env={"OMP_NUM_THREADS": "1"},
+        ) as local,
+        Client(local) as client,
+    ):
         yield local, client
 
 
@@ -60,7 +66,9 @@ def assert_one_intact_mask_per_image(catalog_path: Path) -> None:
         assert labelled.size > 0.5 * mask.size and labelled.max() < len(SUIM_CODES)
 
 
-def test_second_run_is_all_cache_hits_and_growth_recomputes_only_new(tmp_path, suim_dir, prefect_api, scheduler):
+def test_second_run_is_all_cache_hits_and_growth_recomputes_only_new(
+    tmp_path, suim_dir, prefect_api, scheduler
+):
     catalog = write_catalog(tmp_path, suim_dir, n_images=4)
     ingest(catalog)
     params = PropagateParams(catalog=str(catalog), survey=SURVEY)
@@ -94,7 +102,11 @@ def test_killed_dask_worker_mid_propagation(tmp_path, suim_dir, prefect_api, sch
     def kill_a_busy_worker() -> None:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not killed:
-            busy = [w for w, keys in scheduler.processing().items() if any("propagate_shard" in str(k) for k in keys)]
+            busy = [
+                w
+                for w, keys in scheduler.processing().items()
+                if any("propagate_shard" in str(k) for k in keys)
+            ]
             if busy:
                 pid = scheduler.run(os.getpid, workers=[busy[0]])[busy[0]]
                 os.kill(pid, signal.SIGKILL)
@@ -130,14 +142,20 @@ propagate_survey(PropagateParams(catalog=sys.argv[1], survey=sys.argv[2], batch_
 """
 
 
-def test_interrupted_run_recomputes_only_unfinished_images(tmp_path, suim_dir, prefect_api, scheduler):
+def test_interrupted_run_recomputes_only_unfinished_images(
+    tmp_path, suim_dir, prefect_api, scheduler
+):
     total = 8
     catalog = write_catalog(tmp_path, suim_dir, n_images=total)
     ingest(catalog)
     env = {**os.environ, "PREFECT_API_URL": prefect_api}
     run = subprocess.Popen(
         [sys.executable, "-c", INTERRUPTED_RUN, str(catalog), SURVEY],
-        cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
     try:
         deadline = time.monotonic() + 240
@@ -176,7 +194,9 @@ def test_bad_image_is_quarantined_not_retried(tmp_path, suim_dir, prefect_api, s
 
 def test_cluster_plan_follows_environment(monkeypatch):
     monkeypatch.setenv(runtime.SCHEDULER_ENV, "tcp://10.0.0.5:8786")
-    assert runtime.plan_cluster(None, None) == runtime.ClusterPlan(kind="address", address="tcp://10.0.0.5:8786")
+    assert runtime.plan_cluster(None, None) == runtime.ClusterPlan(
+        kind="address", address="tcp://10.0.0.5:8786"
+    )
     monkeypatch.delenv(runtime.SCHEDULER_ENV)
     assert runtime.plan_cluster("tcp://catalog:8786", 3).address == "tcp://catalog:8786"
     local = runtime.plan_cluster(None, 3)
@@ -198,7 +218,9 @@ def test_plas_run_is_registered_through_the_entry_point():
     from plas.cli import build_parser
 
     args = build_parser().parse_args(["run", "catalog.yaml", "--survey", "demo", "--no-train"])
-    assert args.surveys == ["demo"] and args.no_train and args.handler.__module__ == "plas_flows.cli"
+    assert (
+        args.surveys == ["demo"] and args.no_train and args.handler.__module__ == "plas_flows.cli"
+    )
 
 
 def test_transient_faults_are_retried_and_bad_input_is_not():
@@ -215,8 +237,13 @@ def test_benchmark_flow_writes_outputs(tmp_path, suim_dir, prefect_api):
     from plas_flows.benchmark import BenchmarkParams, benchmark_methods
 
     catalog = write_catalog(tmp_path, suim_dir, n_images=2)
-    outcome = benchmark_methods(BenchmarkParams(catalog=str(catalog), survey=SURVEY, methods=["nearest"], points=[10, 25]))
-    assert [(r["method"], r["points_per_image"]) for r in outcome["rows"]] == [("nearest", 10), ("nearest", 25)]
+    outcome = benchmark_methods(
+        BenchmarkParams(catalog=str(catalog), survey=SURVEY, methods=["nearest"], points=[10, 25])
+    )
+    assert [(r["method"], r["points_per_image"]) for r in outcome["rows"]] == [
+        ("nearest", 10),
+        ("nearest", 25),
+    ]
     assert all(0 <= r["miou"] <= 1 for r in outcome["rows"])
     assert all(Path(path).is_file() for path in outcome["files"].values())
 
@@ -236,7 +263,10 @@ def test_survey_rule_fits_one_classifier_per_survey_and_reruns_are_cache_hits(
     assert first.computed == 3
     root = load_catalog(catalog).storage.root
     image_id = parquet.read_images(root, SURVEY)["image_id"].iloc[0]
-    assert MaskStore(root).attrs(SURVEY, image_id)["parameters"]["engine"]["unlabelled_rule"] == "survey"
+    assert (
+        MaskStore(root).attrs(SURVEY, image_id)["parameters"]["engine"]["unlabelled_rule"]
+        == "survey"
+    )
     written = stored(catalog)
 
     second = propagate_survey(params)

@@ -45,7 +45,9 @@ def test_cover_from_a_known_mask_and_points(tmp_path) -> None:
     low, high = wilson_interval(np.array([4]), np.array([10]))
     assert a.loc["Porit", "point_ci_low_percent"] == pytest.approx(100 * low[0])
     assert a.loc["Porit", "point_ci_high_percent"] == pytest.approx(100 * high[0])
-    assert a.loc["Sand", "point_cover_percent"] == 0.0 and a.loc["Sand", "point_ci_high_percent"] > 0
+    assert (
+        a.loc["Sand", "point_cover_percent"] == 0.0 and a.loc["Sand", "point_ci_high_percent"] > 0
+    )
     b = per_image[per_image["image"] == "b"]
     assert b["point_cover_percent"].isna().all()  # a mask but no points
 
@@ -87,7 +89,9 @@ def test_suggestions_find_a_small_region_that_random_points_miss() -> None:
     patch[8:20, 96:108] = True
     existing = sample_points(np.where(patch, 255, 0).astype(np.uint8), 10, seed=3)
     random_extra = sample_points(np.zeros(patch.shape, np.uint8), 6, seed=5)
-    assert not patch[random_extra.rows, random_extra.cols].any()  # 1.3 % of the image: chance misses it
+    assert not patch[
+        random_extra.rows, random_extra.cols
+    ].any()  # 1.3 % of the image: chance misses it
     rows, cols = suggest_points(features, existing, 6)
     assert len(rows) == 6
     assert patch[rows, cols].any()
@@ -95,7 +99,9 @@ def test_suggestions_find_a_small_region_that_random_points_miss() -> None:
 
 def test_suggestions_keep_away_from_points_and_are_deterministic() -> None:
     _, features = _reef_with_a_small_patch()
-    existing = Points(rows=np.array([20, 45, 5, 80]), cols=np.array([60, 20, 5, 110]), classes=np.zeros(4))
+    existing = Points(
+        rows=np.array([20, 45, 5, 80]), cols=np.array([60, 20, 5, 110]), classes=np.zeros(4)
+    )
     rows, cols = suggest_points(features, existing, 8, min_distance=12.0)
     assert len(rows) == 8
     all_rows = np.concatenate([existing.rows, rows])

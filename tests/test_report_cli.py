@@ -53,7 +53,9 @@ def test_cli_suggest_points_writes_coralnet_csv_away_from_points(tmp_path: Path)
     image[(rows - 20) ** 2 + (cols - 18) ** 2 < 12**2] = (220, 180, 60)
     write_png(tmp_path / "images" / "tile.png", image)
     points = tmp_path / "points.csv"
-    points.write_text("Name,Row,Column,Label\ntile.png,20,18,Porit\ntile.png,5,50,Sand\ntile.png,35,3,Sand\n")
+    points.write_text(
+        "Name,Row,Column,Label\ntile.png,20,18,Porit\ntile.png,5,50,Sand\ntile.png,35,3,Sand\n"
+    )
     out = tmp_path / "suggested.csv"
     code = main([
         "suggest-points", "--images", str(tmp_path / "images"), "--points", str(points),
@@ -63,9 +65,16 @@ def test_cli_suggest_points_writes_coralnet_csv_away_from_points(tmp_path: Path)
     assert code == 0
     suggested = pd.read_csv(out, keep_default_na=False)
     assert list(suggested.columns) == ["Name", "Row", "Column", "Label"]
-    assert len(suggested) == 4 and (suggested["Name"] == "tile.png").all() and (suggested["Label"] == "").all()
+    assert (
+        len(suggested) == 4
+        and (suggested["Name"] == "tile.png").all()
+        and (suggested["Label"] == "").all()
+    )
     existing = np.array([[20, 18], [5, 50], [35, 3]])
-    gaps = np.hypot(suggested["Row"].to_numpy()[:, None] - existing[:, 0], suggested["Column"].to_numpy()[:, None] - existing[:, 1])
+    gaps = np.hypot(
+        suggested["Row"].to_numpy()[:, None] - existing[:, 0],
+        suggested["Column"].to_numpy()[:, None] - existing[:, 1],
+    )
     assert gaps.min() >= 6
     agreement = pd.read_csv(tmp_path / "suggested_agreement.csv")
     assert agreement.loc[0, "full_agreement_fraction"] <= 1.0
@@ -90,7 +99,9 @@ def test_cli_cover_from_an_ingested_catalog_matches_the_files(tmp_path: Path) ->
         "masks": {"format": "index_png", "path": str(folder / "masks")},
     }  # fmt: skip
     path = tmp_path / "catalog.yaml"
-    path.write_text(yaml.safe_dump({"storage": {"root": str(tmp_path / "var")}, "surveys": [survey]}))
+    path.write_text(
+        yaml.safe_dump({"storage": {"root": str(tmp_path / "var")}, "surveys": [survey]})
+    )
     ingest_survey(load_catalog(path), "demo")
     out = tmp_path / "cover"
     assert main(["cover", str(path), "--kind", "ground_truth", "--out", str(out)]) == 0
@@ -99,11 +110,16 @@ def test_cli_cover_from_an_ingested_catalog_matches_the_files(tmp_path: Path) ->
     labelset = read_labelset(folder / "labelset.csv")
     frame, _ = read_coralnet_points(folder / "points.csv", labelset)
     points = points_by_image(frame)
-    masks = {name: read_index_mask(folder / "masks" / (Path(name).stem + ".png")) for name in points}
+    masks = {
+        name: read_index_mask(folder / "masks" / (Path(name).stem + ".png")) for name in points
+    }
     expected = image_cover(masks, points, labelset, "demo")
     assert len(stored) == len(expected) == 3 * len(labelset)
     key = ["image", "class_index"]
-    stored, expected = stored.sort_values(key).reset_index(drop=True), expected.sort_values(key).reset_index(drop=True)
+    stored, expected = (
+        stored.sort_values(key).reset_index(drop=True),
+        expected.sort_values(key).reset_index(drop=True),
+    )
     assert stored["image"].tolist() == expected["image"].tolist()
     np.testing.assert_allclose(stored["mask_cover_percent"], expected["mask_cover_percent"])
     np.testing.assert_allclose(stored["point_cover_percent"], expected["point_cover_percent"])

@@ -100,8 +100,21 @@ def test_cli_train_resume_predict_evaluate(catalog_path: Path, capsys) -> None:
     assert main(["train", str(catalog_path)]) == 0  # a retry: nothing left to do
     assert "resumed after epoch 2" in capsys.readouterr().out
 
-    assert main(["predict", str(catalog_path), "--model", str(best), "--survey", "demo",
-                 "--device", "cpu"]) == 0
+    assert (
+        main(
+            [
+                "predict",
+                str(catalog_path),
+                "--model",
+                str(best),
+                "--survey",
+                "demo",
+                "--device",
+                "cpu",
+            ]
+        )
+        == 0
+    )
     store = MaskStore(catalog.storage.root)
     images = read_images(catalog.storage.root, "demo")
     for row in images.itertuples():
@@ -110,13 +123,39 @@ def test_cli_train_resume_predict_evaluate(catalog_path: Path, capsys) -> None:
         assert confidence.max() <= 100
     assert store.attrs("demo", images["image_id"][0], kind="predicted")["method"] == "deeplabv3plus"
     assert "demo: 6 predicted, 0 already there" in capsys.readouterr().out
-    assert main(["predict", str(catalog_path), "--model", str(best), "--survey", "demo",
-                 "--device", "cpu"]) == 0
+    assert (
+        main(
+            [
+                "predict",
+                str(catalog_path),
+                "--model",
+                str(best),
+                "--survey",
+                "demo",
+                "--device",
+                "cpu",
+            ]
+        )
+        == 0
+    )
     assert "0 predicted, 6 already there" in capsys.readouterr().out
 
     out = catalog_path.parent / "evaluation"
-    assert main(["evaluate-model", str(catalog_path), "--model", str(best), "--out", str(out),
-                 "--device", "cpu"]) == 0
+    assert (
+        main(
+            [
+                "evaluate-model",
+                str(catalog_path),
+                "--model",
+                str(best),
+                "--out",
+                str(out),
+                "--device",
+                "cpu",
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "| demo | dense masks |" in printed and "| demo-points | held-out points |" in printed
     scores = json.loads((out / "demo-points" / "scores.json").read_text())

@@ -160,7 +160,9 @@ def test_local_weights_are_loaded_and_nothing_is_downloaded(tmp_path: Path) -> N
     with_encoder = build_model(TrainConfig(encoder_weights=tmp_path / "encoder.pt", seed=9), 3)
     key = "conv1.weight"
     assert torch.equal(with_encoder.encoder.state_dict()[key], donor.encoder.state_dict()[key])
-    assert not torch.equal(with_encoder.segmentation_head[0].weight, donor.segmentation_head[0].weight)
+    assert not torch.equal(
+        with_encoder.segmentation_head[0].weight, donor.segmentation_head[0].weight
+    )
     full = build_model(TrainConfig(model_weights=tmp_path / "full.pt", seed=9), 3)
     assert torch.equal(full.segmentation_head[0].weight, donor.segmentation_head[0].weight)
     with pytest.raises(ValueError, match="full.pt: weights do not fit"):
@@ -184,8 +186,15 @@ def test_bf16_autocast_trains_on_cpu(tmp_path: Path) -> None:
     for index in range(2):
         image, mask = coordinate_image(64, 64)
         samples.append(Sample(f"s{index}", InMemory(image), InMemory(mask % 3), group=f"g{index}"))
-    config = TrainConfig(epochs=1, crop_size=64, batch_size=2, precision="bf16", device="cpu",
-                         tile_size=64, tile_overlap=16)
+    config = TrainConfig(
+        epochs=1,
+        crop_size=64,
+        batch_size=2,
+        precision="bf16",
+        device="cpu",
+        tile_size=64,
+        tile_overlap=16,
+    )
     data = SegmentationData(samples[:1] * 2, samples[1:], ["a", "b", "c"])
     result = train_segmenter(data, config, tmp_path)
     assert np.isfinite(result.history[0].loss) and 0 <= result.best_miou <= 1
@@ -195,8 +204,12 @@ def test_loader_workers_give_the_same_crops_as_the_main_process() -> None:
     from torch.utils.data import DataLoader
 
     image, mask = coordinate_image(90, 110)
-    dataset = CropDataset([Sample("a", InMemory(image), InMemory(mask), "a")] * 3,
-                          crop_size=32, crops_per_image=2, seed=1)
+    dataset = CropDataset(
+        [Sample("a", InMemory(image), InMemory(mask), "a")] * 3,
+        crop_size=32,
+        crops_per_image=2,
+        seed=1,
+    )
     batches = {}
     for workers in (0, 2):
         sampler = EpochSampler(len(dataset), seed=1)

@@ -93,7 +93,9 @@ def test_killed_training_resumes_and_evaluates(eilat_dir: Path, tmp_path: Path) 
     data = tiny_data(eilat_dir)
     seen: list[int] = []
     result = train_segmenter(
-        data, config.model_copy(update={"epochs": epochs}), out_dir,
+        data,
+        config.model_copy(update={"epochs": epochs}),
+        out_dir,
         on_epoch_end=lambda record: seen.append(record.epoch),
     )
     # The epoch counter continued: only the missing epochs ran, the history is whole.
@@ -129,7 +131,9 @@ def test_killed_training_resumes_and_evaluates(eilat_dir: Path, tmp_path: Path) 
     # Evaluating the saved checkpoint reproduces the last epoch's validation scores.
     assert evaluation.scores.miou == pytest.approx(result.history[-1].miou, abs=1e-6)
     assert evaluation.confusion.shape == (10, 10)
-    assert evaluation.labelled_pixels == sum(int((load_mask(s.mask) != 255).sum()) for s in data.validation)
+    assert evaluation.labelled_pixels == sum(
+        int((load_mask(s.mask) != 255).sum()) for s in data.validation
+    )
     for key in ("figure", "csv", "markdown", "json"):
         assert Path(evaluation.files[key]).stat().st_size > 0
     scores = json.loads(Path(evaluation.files["json"]).read_text())
@@ -165,7 +169,9 @@ def test_early_stopping_counts_epochs_without_a_better_miou() -> None:
     config = TrainConfig(epochs=10, early_stopping_patience=2)
     progress = _Progress()
     improved = [
-        _update(progress, EpochRecord(epoch=e, loss=1.0, seconds=0.0, pa=0.5, mpa=0.5, miou=m), config)
+        _update(
+            progress, EpochRecord(epoch=e, loss=1.0, seconds=0.0, pa=0.5, mpa=0.5, miou=m), config
+        )
         for e, m in enumerate([0.1, 0.2, 0.15, 0.2], start=1)
     ]
     assert improved == [True, True, False, False]  # equal is not better

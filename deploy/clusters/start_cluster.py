@@ -28,13 +28,17 @@ CLUSTER_CLASSES = {
 def cluster_class(kind: str) -> type:
     """Import the class for ``kind``, naming the package to install when it is missing."""
     if kind not in CLUSTER_CLASSES:
-        raise SystemExit(f"unknown cluster kind {kind!r}; expected one of {sorted(CLUSTER_CLASSES)}")
+        raise SystemExit(
+            f"unknown cluster kind {kind!r}; expected one of {sorted(CLUSTER_CLASSES)}"
+        )
     module_name, class_name = CLUSTER_CLASSES[kind].split(":")
     try:
         return getattr(importlib.import_module(module_name), class_name)
     except ImportError as error:
         package = module_name.replace("_", "-")
-        raise SystemExit(f"cluster kind {kind!r} needs `pip install {package}` ({error})") from error
+        raise SystemExit(
+            f"cluster kind {kind!r} needs `pip install {package}` ({error})"
+        ) from error
 
 
 def main(spec_path: str) -> None:

@@ -10,7 +10,9 @@ from plas.labels import IGNORE
 from plas.labels.points import Points
 
 
-def majority_labels(segment_of_point: np.ndarray, classes: np.ndarray, num_segments: int) -> np.ndarray:
+def majority_labels(
+    segment_of_point: np.ndarray, classes: np.ndarray, num_segments: int
+) -> np.ndarray:
     """Majority class of the points inside each segment: uint8 [num_segments], 255 where none.
 
     One bincount over (segment, class) pairs; a tie goes to the lowest class index (documented,
@@ -44,7 +46,9 @@ def nearest_index(full: int, working: int) -> np.ndarray:
     return np.minimum(((np.arange(full) + 0.5) * working / full).astype(np.int64), working - 1)
 
 
-def points_to_working(points: Points, full_shape: tuple[int, int], shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+def points_to_working(
+    points: Points, full_shape: tuple[int, int], shape: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
     """Point rows and columns on the working grid (int64 [P] each)."""
     rows = nearest_index(full_shape[0], shape[0])[points.rows]
     cols = nearest_index(full_shape[1], shape[1])[points.cols]
@@ -67,8 +71,10 @@ def check_inputs(image: np.ndarray, points: Points) -> None:
         raise ValueError(f"an RGB image is [H, W, 3], got shape {image.shape}")
     height, width = image.shape[:2]
     if len(points) and (
-        points.rows.min() < 0 or points.cols.min() < 0
-        or points.rows.max() >= height or points.cols.max() >= width
+        points.rows.min() < 0
+        or points.cols.min() < 0
+        or points.rows.max() >= height
+        or points.cols.max() >= width
     ):
         raise ValueError(f"points fall outside the {height}x{width} image")
     if len(points) and points.classes.max() >= IGNORE:

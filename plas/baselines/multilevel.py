@@ -55,12 +55,16 @@ class MultilevelConfig(Strict):
 def level_counts(num_points: int, config: MultilevelConfig = MultilevelConfig()) -> tuple[int, ...]:
     """Superpixel counts per level, finest first (geometric schedule, at least 1 each)."""
     counts = np.geomspace(
-        config.finest_ratio * max(num_points, 1), config.coarsest_ratio * max(num_points, 1), config.levels
+        config.finest_ratio * max(num_points, 1),
+        config.coarsest_ratio * max(num_points, 1),
+        config.levels,
     )
     return tuple(max(1, int(round(c))) for c in counts)
 
 
-def superpixel_levels(image: np.ndarray, counts: tuple[int, ...], config: MultilevelConfig) -> np.ndarray:
+def superpixel_levels(
+    image: np.ndarray, counts: tuple[int, ...], config: MultilevelConfig
+) -> np.ndarray:
     """SLIC segment ids per level on the working grid: int32 [L, h, w], ids from 0 per level."""
     shape = working_shape(*image.shape[:2], config.max_side)
     lab = rgb2lab(resize_image(image, shape) / 255.0)  # [h, w, 3], converted once for all levels
@@ -70,14 +74,22 @@ def superpixel_levels(image: np.ndarray, counts: tuple[int, ...], config: Multil
     pixels = shape[0] * shape[1]
     return np.stack(
         [
-            slic(lab, n_segments=min(count, pixels), compactness=compactness,
-                 convert2lab=False, start_label=0, channel_axis=-1)
+            slic(
+                lab,
+                n_segments=min(count, pixels),
+                compactness=compactness,
+                convert2lab=False,
+                start_label=0,
+                channel_axis=-1,
+            )
             for count in counts
         ]
     ).astype(np.int32)
 
 
-def level_labels(levels: np.ndarray, rows: np.ndarray, cols: np.ndarray, classes: np.ndarray) -> np.ndarray:
+def level_labels(
+    levels: np.ndarray, rows: np.ndarray, cols: np.ndarray, classes: np.ndarray
+) -> np.ndarray:
     """Majority point label of every superpixel, painted per level: uint8 [L, h, w], 255 = none.
 
     All levels vote in one bincount: level l's ids are offset past the ids of levels before it.
@@ -150,11 +162,15 @@ def multilevel(
     )
 
 
-def coralseg(image: np.ndarray, points: Points, config: MultilevelConfig = MultilevelConfig()) -> PropagationResult:
+def coralseg(
+    image: np.ndarray, points: Points, config: MultilevelConfig = MultilevelConfig()
+) -> PropagationResult:
     """CoralSeg multilevel superpixels, levels joined from the finest."""
     return multilevel(image, points, "join", config)
 
 
-def fast_multilevel(image: np.ndarray, points: Points, config: MultilevelConfig = MultilevelConfig()) -> PropagationResult:
+def fast_multilevel(
+    image: np.ndarray, points: Points, config: MultilevelConfig = MultilevelConfig()
+) -> PropagationResult:
     """Fast Multilevel: per-pixel mode over the levels that gave a label."""
     return multilevel(image, points, "mode", config)

@@ -25,7 +25,9 @@ def nearest_point(image: np.ndarray, points: Points) -> PropagationResult:
     if len(points) == 0:
         mask = np.full((height, width), IGNORE, np.uint8)
         return baseline_result(
-            mask, np.zeros_like(mask), np.full((1, height, width), -1, np.int32),
+            mask,
+            np.zeros_like(mask),
+            np.full((1, height, width), -1, np.int32),
             {"nearest": time.perf_counter() - start},
         )
     pixel = points.rows.astype(np.int64) * width + points.cols
@@ -36,7 +38,9 @@ def nearest_point(image: np.ndarray, points: Points) -> PropagationResult:
     seed_rows, seed_cols = distance_transform_edt(
         ~is_seed.reshape(height, width), return_distances=False, return_indices=True
     )  # [2, H, W] -> nearest seed per pixel
-    nearest_seed = np.searchsorted(seed_pixels, seed_rows.astype(np.int64) * width + seed_cols)  # [H, W]
+    nearest_seed = np.searchsorted(
+        seed_pixels, seed_rows.astype(np.int64) * width + seed_cols
+    )  # [H, W]
     mask = seed_class[nearest_seed]
     return baseline_result(
         mask=mask,

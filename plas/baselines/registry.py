@@ -21,6 +21,7 @@ from plas.labels.points import Points
 
 BatchMethod = Callable[[Sequence[np.ndarray], Sequence[Points]], list[PropagationResult]]
 
+
 @dataclass
 class MethodRegistry:
     """Builds methods by name with shared settings; the encoder is built on first need."""
@@ -37,7 +38,9 @@ class MethodRegistry:
         if name == "coralseg":
             return self._per_image(lambda image, points: coralseg(image, points, self.multilevel))
         if name == "fast-multilevel":
-            return self._per_image(lambda image, points: fast_multilevel(image, points, self.multilevel))
+            return self._per_image(
+                lambda image, points: fast_multilevel(image, points, self.multilevel)
+            )
         if name == "nearest":
             return self._per_image(nearest_point)
         if name in ("feature-nn", "feature-xy-nn"):
@@ -47,8 +50,13 @@ class MethodRegistry:
             weight = self.position_weight if name == "feature-xy-nn" else 0.0
             return self._per_image(
                 lambda image, points: feature_nearest_neighbour(
-                    image, points, encoder=encoder, config=self.propagation.engine,
-                    device=self.device, position_weight=weight, bandwidths=self.propagation.single,
+                    image,
+                    points,
+                    encoder=encoder,
+                    config=self.propagation.engine,
+                    device=self.device,
+                    position_weight=weight,
+                    bandwidths=self.propagation.single,
                 )
             )
         if name == "ssn":
@@ -57,12 +65,18 @@ class MethodRegistry:
             encoder = self._encoder()
             return self._per_image(
                 lambda image, points: ssn_superpixels(
-                    image, points, encoder=encoder, config=self.propagation.engine,
-                    bandwidths=self.propagation.single, device=self.device,
+                    image,
+                    points,
+                    encoder=encoder,
+                    config=self.propagation.engine,
+                    bandwidths=self.propagation.single,
+                    device=self.device,
                 )
             )
         if name in ("plas-single", "plas-ensemble"):
-            return self._engine(self.propagation.model_copy(update={"ensemble": name == "plas-ensemble"}))
+            return self._engine(
+                self.propagation.model_copy(update={"ensemble": name == "plas-ensemble"})
+            )
         raise ValueError(f"unknown method {name!r}; known methods: {', '.join(METHOD_NAMES)}")
 
     def _encoder(self) -> object:
@@ -79,7 +93,11 @@ class MethodRegistry:
 
         def run(images: Sequence[np.ndarray], points: Sequence[Points]) -> list[PropagationResult]:
             return propagate(
-                list(images), list(points), config, device=self.device, encoder=encoder,
+                list(images),
+                list(points),
+                config,
+                device=self.device,
+                encoder=encoder,
                 batch_size=self.batch_size,
             )
 
@@ -88,7 +106,10 @@ class MethodRegistry:
     @staticmethod
     def _per_image(single: Callable[[np.ndarray, Points], PropagationResult]) -> BatchMethod:
         def run(images: Sequence[np.ndarray], points: Sequence[Points]) -> list[PropagationResult]:
-            return [single(image, image_points) for image, image_points in zip(images, points, strict=True)]
+            return [
+                single(image, image_points)
+                for image, image_points in zip(images, points, strict=True)
+            ]
 
         return run
 

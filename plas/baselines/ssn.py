@@ -55,7 +55,9 @@ def ssn_superpixels(
     device = torch.device(device)
     start = time.perf_counter()
     grid = grid_for(*shape, config.num_superpixels)
-    tensor = torch.from_numpy(np.array(resize_image(image, shape))).to(device)[None]  # a writable copy
+    tensor = torch.from_numpy(np.array(resize_image(image, shape))).to(device)[
+        None
+    ]  # a writable copy
     with torch.inference_mode():
         fast = inference_encoder(encoder, config.precision, device)
         features = ssn_features(tensor, grid, fast, config, bandwidths)  # [1, N, D]

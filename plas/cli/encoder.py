@@ -26,13 +26,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "a rerun with the same data and settings does nothing.",
     )
     parser.add_argument("catalog", type=Path, help="catalog.yaml")
-    parser.add_argument("--survey", action="append", help="survey id (repeatable; default: the "
-                        "catalog's training surveys)")
-    parser.add_argument("--labels", choices=("dense", "points"), required=True,
-                        help="dense: the surveys' dense masks; points: their point labels only")
+    parser.add_argument(
+        "--survey",
+        action="append",
+        help="survey id (repeatable; default: the catalog's training surveys)",
+    )
+    parser.add_argument(
+        "--labels",
+        choices=("dense", "points"),
+        required=True,
+        help="dense: the surveys' dense masks; points: their point labels only",
+    )
     parser.add_argument("--out", type=Path, required=True, help="weights file to write (.pt)")
-    parser.add_argument("--iterations", type=int,
-                        help="optimiser steps (default 150: about 5 minutes on one CPU core)")
+    parser.add_argument(
+        "--iterations",
+        type=int,
+        help="optimiser steps (default 150: about 5 minutes on one CPU core)",
+    )
     parser.add_argument("--crop-size", type=int, help="square crop side in scaled pixels")
     parser.add_argument("--batch-size", type=int, help="crops per step")
     parser.add_argument("--learning-rate", type=float)
@@ -49,18 +59,23 @@ def run_train_encoder(args: argparse.Namespace) -> int:
     from plas.encoder.catalog import train_encoder
 
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
-    overrides = {name: getattr(args, name) for name in _OVERRIDES if getattr(args, name) is not None}
+    overrides = {
+        name: getattr(args, name) for name in _OVERRIDES if getattr(args, name) is not None
+    }
     try:
         config = EncoderTrainConfig(labels=args.labels, **overrides)
         catalog = load_catalog(args.catalog)
-        result = train_encoder(catalog, args.survey, args.out, config,
-                               resume=not args.restart, progress=print)
+        result = train_encoder(
+            catalog, args.survey, args.out, config, resume=not args.restart, progress=print
+        )
     except (OSError, ValueError, KeyError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     if result.resumed_from_iteration and not result.cache_hit:
         print(f"resumed after iteration {result.resumed_from_iteration}")
-    print(f"{result.iterations_completed} iterations; loss on fixed crops "
-          f"{result.monitor_loss_before:.4f} -> {result.monitor_loss_after:.4f}; "
-          f"weights {result.weights}")
+    print(
+        f"{result.iterations_completed} iterations; loss on fixed crops "
+        f"{result.monitor_loss_before:.4f} -> {result.monitor_loss_after:.4f}; "
+        f"weights {result.weights}"
+    )
     return 0

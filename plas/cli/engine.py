@@ -29,7 +29,6 @@ if TYPE_CHECKING:
     from plas.metrics import Scores
 
 
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add this area's sub-commands; each sets `handler` to a function of the parsed args."""
     _register_propagate(subparsers)
@@ -286,7 +285,9 @@ def _propagate_in_batches(
     classifier = None
     if config.engine.unlabelled_rule == "survey":
         print(f"fitting the survey classifier on the points of {len(jobs)} images", file=sys.stderr)
-        classifier = fit_jobs_classifier(jobs, config, len(labelset), encoder=encoder, device=device)
+        classifier = fit_jobs_classifier(
+            jobs, config, len(labelset), encoder=encoder, device=device
+        )
     with tqdm(total=len(jobs), unit="image", desc="propagate") as progress:
 
         def on_outcome(outcome) -> None:
@@ -367,9 +368,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     from plas.metrics import confusion_matrix, scores
 
     try:
-        labelset = (
-            load_labelset(args.labelset, args.labelset_format) if args.labelset else None
-        )
+        labelset = load_labelset(args.labelset, args.labelset_format) if args.labelset else None
         truths = list_images(args.gt)
         predictions = list_images(args.pred)
     except (OSError, ValueError) as error:

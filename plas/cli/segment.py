@@ -24,7 +24,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     train.add_argument("catalog", type=Path, help="catalog.yaml")
     train.add_argument("--out", type=Path, help="model folder (default: under the storage root)")
     train.add_argument(
-        "--labels", choices=("propagated", "ground_truth"), default="propagated",
+        "--labels",
+        choices=("propagated", "ground_truth"),
+        default="propagated",
         help="masks to learn from: propagated (Stage One) or imported dense ground truth",
     )
     train.add_argument("--epochs", type=int, help="override training.epochs")
@@ -50,12 +52,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     evaluate.add_argument("catalog", type=Path, help="catalog.yaml")
     evaluate.add_argument("--model", type=Path, required=True, help="a checkpoint (best.pt)")
     evaluate.add_argument(
-        "--split", choices=("test", "validation", "train", "all"),
+        "--split",
+        choices=("test", "validation", "train", "all"),
         help="images to score, by the catalogue's split rule (default: test, or validation "
         "when the rule holds no test images)",
     )
-    evaluate.add_argument("--out", type=Path, help="folder for figures and tables "
-                          "(default: <model folder>/evaluation-<split>)")
+    evaluate.add_argument(
+        "--out",
+        type=Path,
+        help="folder for figures and tables (default: <model folder>/evaluation-<split>)",
+    )
     evaluate.add_argument("--device", default="auto")
     evaluate.set_defaults(handler=run_evaluate)
 
@@ -77,8 +83,9 @@ def run_train(args: argparse.Namespace) -> int:
     config = type(config).model_validate(config.model_dump())
     data = training_data(catalog, labels=args.labels)
     try:
-        out = args.out or model_dir(catalog.storage.root, args.labels,
-                                    data.description["dataset_hash"])
+        out = args.out or model_dir(
+            catalog.storage.root, args.labels, data.description["dataset_hash"]
+        )
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -87,8 +94,10 @@ def run_train(args: argparse.Namespace) -> int:
     if result.resumed_from_epoch:
         print(f"resumed after epoch {result.resumed_from_epoch}")
     best = "n/a" if result.best_miou is None else f"{100 * result.best_miou:.2f}"
-    print(f"{result.epochs_completed} epochs; best validation mIoU {best} at epoch "
-          f"{result.best_epoch}; model {result.best_checkpoint}")
+    print(
+        f"{result.epochs_completed} epochs; best validation mIoU {best} at epoch "
+        f"{result.best_epoch}; model {result.best_checkpoint}"
+    )
     return 0
 
 
@@ -102,10 +111,17 @@ def run_predict(args: argparse.Namespace) -> int:
     failed = 0
     for survey in surveys:
         catalog.survey(survey)
-        report = predict_survey(catalog.storage.root, survey, str(args.model),
-                                device=args.device, overwrite=args.overwrite)
-        print(f"{survey}: {report.written} predicted, {report.skipped} already there, "
-              f"{len(report.rejections)} refused, {report.seconds:.1f} s")
+        report = predict_survey(
+            catalog.storage.root,
+            survey,
+            str(args.model),
+            device=args.device,
+            overwrite=args.overwrite,
+        )
+        print(
+            f"{survey}: {report.written} predicted, {report.skipped} already there, "
+            f"{len(report.rejections)} refused, {report.seconds:.1f} s"
+        )
         for rejection in report.rejections:
             print(f"  refused {rejection}")
         failed += len(report.rejections)
@@ -121,18 +137,27 @@ def run_evaluate(args: argparse.Namespace) -> int:
     catalog = load_catalog(args.catalog)
     sets = evaluation_sets(catalog, split=args.split)
     if not sets:
-        print(f"no {args.split or 'test/validation'} images with ground truth to evaluate",
-              file=sys.stderr)
+        print(
+            f"no {args.split or 'test/validation'} images with ground truth to evaluate",
+            file=sys.stderr,
+        )
         return 1
     out = args.out or args.model.parent / f"evaluation-{sets[0].split}"
     print(f"scoring the {sets[0].split} split")
     print("| survey | ground truth | images | PA | mPA | mIoU |")
     print("| --- | --- | ---: | ---: | ---: | ---: |")
     for entry in sets:
-        result = evaluate_segmenter(args.model, entry.samples, ground_truth=entry.ground_truth,
-                                    out_dir=out / entry.survey, device=args.device)
+        result = evaluate_segmenter(
+            args.model,
+            entry.samples,
+            ground_truth=entry.ground_truth,
+            out_dir=out / entry.survey,
+            device=args.device,
+        )
         pct = result.scores.as_percent()
-        print(f"| {entry.survey} | {entry.ground_truth} | {result.images} | {pct['PA']:.2f} | "
-              f"{pct['mPA']:.2f} | {pct['mIoU']:.2f} |")
+        print(
+            f"| {entry.survey} | {entry.ground_truth} | {result.images} | {pct['PA']:.2f} | "
+            f"{pct['mPA']:.2f} | {pct['mIoU']:.2f} |"
+        )
     print(f"figures and per-class tables under {out}")
     return 0

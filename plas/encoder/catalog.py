@@ -49,13 +49,13 @@ class EncoderImages:
         if self.points is not None:
             columns = ["survey", "image_id", "row", "column", "class_index"]
             ordered = self.points[columns].sort_values(columns, ignore_index=True)
-            payload["points"] = stable_hash(pd.util.hash_pandas_object(ordered, index=False).to_numpy())
+            payload["points"] = stable_hash(
+                pd.util.hash_pandas_object(ordered, index=False).to_numpy()
+            )
         return stable_hash(payload)
 
 
-def encoder_images(
-    catalog: Catalog, survey_ids: Sequence[str], labels: str
-) -> EncoderImages:
+def encoder_images(catalog: Catalog, survey_ids: Sequence[str], labels: str) -> EncoderImages:
     """Train-split images of ``survey_ids`` that have labels of the ``labels`` kind."""
     from plas.store.masks import MaskStore
     from plas.store.parquet import read_points
@@ -67,7 +67,9 @@ def encoder_images(
     points = None
     if labels == "dense":
         store = MaskStore(root)
-        rows = rows[[store.has(r.survey, r.image_id, kind="ground_truth") for r in rows.itertuples()]]
+        rows = rows[
+            [store.has(r.survey, r.image_id, kind="ground_truth") for r in rows.itertuples()]
+        ]
     else:
         points = pd.concat([read_points(root, s.id) for s in surveys], ignore_index=True)
         keys = ["survey", "image_id"]
@@ -93,7 +95,9 @@ def load_samples(images: EncoderImages, root: str) -> list[EncoderSample]:
     samples = []
     for row in images.rows.itertuples():
         if dense:
-            labels: np.ndarray | Points = store.read(row.survey, row.image_id, kind="ground_truth")[0]
+            labels: np.ndarray | Points = store.read(row.survey, row.image_id, kind="ground_truth")[
+                0
+            ]
         else:
             group = by_image.get_group((row.survey, row.image_id))
             labels = Points(
@@ -108,15 +112,17 @@ def training_surveys(catalog: Catalog, survey_ids: Sequence[str] | None) -> list
     return list(survey_ids or [s.id for s in catalog.train_surveys])
 
 
-def encoder_training_key(catalog: Catalog, survey_ids: Sequence[str] | None,
-                         config: EncoderTrainConfig) -> str:
+def encoder_training_key(
+    catalog: Catalog, survey_ids: Sequence[str] | None, config: EncoderTrainConfig
+) -> str:
     """The cache key :func:`train_encoder` gives this training (reads only the tables)."""
     images = encoder_images(catalog, training_surveys(catalog, survey_ids), config.labels)
     return training_key(images.data_hash, config, _from_random_init(catalog.propagation))
 
 
-def default_weights_path(catalog: Catalog, survey_ids: Sequence[str] | None,
-                         config: EncoderTrainConfig) -> Path:
+def default_weights_path(
+    catalog: Catalog, survey_ids: Sequence[str] | None, config: EncoderTrainConfig
+) -> Path:
     """``<storage root>/models/encoder-<labels>-<key>.pt``: one file per distinct training."""
     root = catalog.storage.root
     if "://" in root:
@@ -146,8 +152,10 @@ def train_encoder(
     if hit is not None:
         progress(f"cache hit: {out} was trained on the same data with the same settings")
         return hit
-    progress(f"training the encoder on {len(images.rows)} images of {', '.join(survey_ids)} "
-             f"({config.labels}) -> {out}")
+    progress(
+        f"training the encoder on {len(images.rows)} images of {', '.join(survey_ids)} "
+        f"({config.labels}) -> {out}"
+    )
     return fit_encoder(
         load_samples(images, catalog.storage.root),
         config,

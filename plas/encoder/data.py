@@ -51,8 +51,9 @@ class CropBatch:
     def crops(self, start: int, stop: int) -> CropBatch:
         """Crops ``start`` to ``stop`` (exclusive) of the batch."""
         part = slice(start, stop)
-        return CropBatch(self.images[part], self.classes[part], self.source[:, part],
-                         self.target[:, part])
+        return CropBatch(
+            self.images[part], self.classes[part], self.source[:, part], self.target[:, part]
+        )
 
 
 def check_samples(samples: Sequence[EncoderSample], labels: str) -> None:
@@ -62,13 +63,17 @@ def check_samples(samples: Sequence[EncoderSample], labels: str) -> None:
     for index, sample in enumerate(samples):
         name = sample.name or f"sample {index}"
         if sample.image.ndim != 3 or sample.image.shape[2] != 3 or sample.image.dtype != np.uint8:
-            raise ValueError(f"{name}: image must be uint8 [H, W, 3], got {sample.image.dtype} "
-                             f"{sample.image.shape}")
+            raise ValueError(
+                f"{name}: image must be uint8 [H, W, 3], got {sample.image.dtype} "
+                f"{sample.image.shape}"
+            )
         if sample.kind != labels:
             raise ValueError(f"{name}: labels are {sample.kind} but the config asks for {labels}")
         if sample.kind == "dense" and sample.labels.shape != sample.image.shape[:2]:
-            raise ValueError(f"{name}: mask {sample.labels.shape} and image "
-                             f"{sample.image.shape[:2]} differ in size")
+            raise ValueError(
+                f"{name}: mask {sample.labels.shape} and image "
+                f"{sample.image.shape[:2]} differ in size"
+            )
 
 
 def rescaled(sample: EncoderSample, scale: float) -> EncoderSample:
@@ -126,8 +131,9 @@ def draw_batch(
         top, left = int(rng.integers(height - side + 1)), int(rng.integers(width - side + 1))
         images.append(sample.image[top : top + side, left : left + side])
         if isinstance(sample.labels, Points):
-            crop, source, target = _point_crop(sample.labels, top, left, side,
-                                               held_out_fraction, parts, rng)
+            crop, source, target = _point_crop(
+                sample.labels, top, left, side, held_out_fraction, parts, rng
+            )
         else:
             crop = sample.labels[top : top + side, left : left + side].reshape(-1)
             source = target = (crop != IGNORE)[None]  # one part: every labelled pixel
@@ -142,8 +148,15 @@ def draw_batch(
     )
 
 
-def _point_crop(points: Points, top: int, left: int, side: int, fraction: float, parts: int,
-                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _point_crop(
+    points: Points,
+    top: int,
+    left: int,
+    side: int,
+    fraction: float,
+    parts: int,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Flat label map of the points inside the crop (one point per pixel), and a fresh split:
     the shuffled points cut into ``parts`` held-out parts of ``fraction`` of them, each part's
     input being every other point (so at 0.5 both halves are predicted from each other). A

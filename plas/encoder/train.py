@@ -97,13 +97,24 @@ def cached_result(weights: Path, key: str) -> EncoderTrainResult | None:
     if not (weights.is_file() and card.is_file()):
         return None
     recorded = json.loads(card.read_text())
-    if recorded.get("cache_key") != key or recorded.get("checkpoint_sha256") != file_sha256(weights):
+    if recorded.get("cache_key") != key or recorded.get("checkpoint_sha256") != file_sha256(
+        weights
+    ):
         return None
     state = torch.load(weights, map_location="cpu", weights_only=True)
     metrics = recorded["metrics"]
     done = int(metrics["iterations"])
-    return EncoderTrainResult(state, weights, done, done, True, [], key,
-                              metrics["monitor_loss_before"], metrics["monitor_loss_after"])
+    return EncoderTrainResult(
+        state,
+        weights,
+        done,
+        done,
+        True,
+        [],
+        key,
+        metrics["monitor_loss_before"],
+        metrics["monitor_loss_after"],
+    )
 
 
 def fit_encoder(
@@ -145,49 +156,76 @@ def fit_encoder(
     history: list[IterationRecord] = []
     initial: float | None = None
     if resume and checkpoint is not None and checkpoint.is_file():
-        history, initial = _restore(checkpoint, config, propagation, data_hash, encoder, optimizer, scaler)
+        history, initial = _restore(
+            checkpoint, config, propagation, data_hash, encoder, optimizer, scaler
+        )
         progress(f"resuming {checkpoint} after iteration {len(history)}")
     resumed_from = len(history)
 
-    losses = _Objective(encoder, grid_for(side, side, config.num_superpixels), config,
-                        propagation, device)
+    losses = _Objective(
+        encoder, grid_for(side, side, config.num_superpixels), config, propagation, device
+    )
     # Fixed crops (iteration 0's draw; training draws from 1 on) scored before and after: the
     # per-iteration loss of a few random crops is too noisy to show progress.
-    monitor = draw_batch(prepared, side, config.monitor_crops, config.held_out_fraction,
-                         config.seed, 0)
+    monitor = draw_batch(
+        prepared, side, config.monitor_crops, config.held_out_fraction, config.seed, 0
+    )
     initial = initial if initial is not None else _monitor_loss(losses, monitor, config.batch_size)
     for iteration in range(resumed_from + 1, config.iterations + 1):
         started = time.perf_counter()
-        batch = draw_batch(prepared, side, config.batch_size, config.held_out_fraction,
-                           config.seed, iteration)
+        batch = draw_batch(
+            prepared, side, config.batch_size, config.held_out_fraction, config.seed, iteration
+        )
         loss, label, compact = losses(batch)
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.step(optimizer)
         scaler.update()
-        history.append(IterationRecord(iteration, loss.item(), label.item(), compact.item(),
-                                       time.perf_counter() - started))
+        history.append(
+            IterationRecord(
+                iteration, loss.item(), label.item(), compact.item(), time.perf_counter() - started
+            )
+        )
         if iteration % config.log_interval == 0 or iteration == config.iterations:
             progress(_log_line(history, config))
         if checkpoint is not None and (
             iteration % config.checkpoint_interval == 0 or iteration == config.iterations
         ):
-            _save_checkpoint(checkpoint, encoder, optimizer, scaler, history, initial, config,
-                             propagation, data_hash)
+            _save_checkpoint(
+                checkpoint,
+                encoder,
+                optimizer,
+                scaler,
+                history,
+                initial,
+                config,
+                propagation,
+                data_hash,
+            )
     final = _monitor_loss(losses, monitor, config.batch_size)
     progress(f"loss on {config.monitor_crops} fixed crops: {initial:.4f} before, {final:.4f} after")
 
     state = {k: v.detach().cpu() for k, v in encoder.state_dict().items()}
     if weights is not None:
         atomic_save(state, weights)
-        data = {**(description or {}), "data_hash": data_hash, "images": len(samples),
-                "labels": config.labels}
-        card = build_card(weights, data=data, parameters=_parameters(config, propagation),
-                          metrics=_metrics(history, initial, final),
-                          class_names=list(class_names), model=MODEL)
+        data = {
+            **(description or {}),
+            "data_hash": data_hash,
+            "images": len(samples),
+            "labels": config.labels,
+        }
+        card = build_card(
+            weights,
+            data=data,
+            parameters=_parameters(config, propagation),
+            metrics=_metrics(history, initial, final),
+            class_names=list(class_names),
+            model=MODEL,
+        )
         write_card(weights, {**card, "cache_key": key})
-    return EncoderTrainResult(state, weights, len(history), resumed_from, False, history, key,
-                              initial, final)
+    return EncoderTrainResult(
+        state, weights, len(history), resumed_from, False, history, key, initial, final
+    )
 
 
 class _Objective:
@@ -195,8 +233,14 @@ class _Objective:
     for 'auto'), then the soft iterations and the losses in float32. Returns (total, label,
     compactness)."""
 
-    def __init__(self, encoder: nn.Module, grid: Grid, config: EncoderTrainConfig,
-                 propagation: PropagationConfig, device: torch.device) -> None:
+    def __init__(
+        self,
+        encoder: nn.Module,
+        grid: Grid,
+        config: EncoderTrainConfig,
+        propagation: PropagationConfig,
+        device: torch.device,
+    ) -> None:
         self.encoder, self.grid, self.config = encoder, grid, config
         self.propagation, self.device = propagation, device
 
@@ -207,14 +251,21 @@ class _Objective:
             return self.encoder(xylab.contiguous())
 
     def __call__(self, batch: CropBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        features = ssn_features(batch.images.to(self.device), self.grid, self._encode,
-                                self.propagation.engine, self.propagation.single).float()
+        features = ssn_features(
+            batch.images.to(self.device),
+            self.grid,
+            self._encode,
+            self.propagation.engine,
+            self.propagation.single,
+        ).float()
         superpixels = soft_superpixels(features, self.grid, self.config.ssn_iterations)
         parts = batch.source.shape[0]  # every part scored against the same assignment
-        label = label_loss(superpixels.assignment.repeat(parts, 1, 1),
-                           batch.classes.to(self.device).repeat(parts, 1),
-                           batch.source.flatten(0, 1).to(self.device),
-                           batch.target.flatten(0, 1).to(self.device))
+        label = label_loss(
+            superpixels.assignment.repeat(parts, 1, 1),
+            batch.classes.to(self.device).repeat(parts, 1),
+            batch.source.flatten(0, 1).to(self.device),
+            batch.target.flatten(0, 1).to(self.device),
+        )
         compact = compactness_loss(features, superpixels)
         return label + self.config.compactness_weight * compact, label, compact
 
@@ -226,12 +277,15 @@ def _parameters(config: EncoderTrainConfig, propagation: PropagationConfig) -> d
     start = engine.weights
     return {
         **config.model_dump(mode="json"),
-        "engine": engine.model_dump(mode="json", include={"feature_mode", "lab_input",
-                                                          "feature_channels", "seed"}),
-        "bandwidths": propagation.single.model_dump(mode="json", include={"sigma_feature",
-                                                                          "sigma_xy"}),
-        "initial_weights": None if start is None else {"path": str(start),
-                                                       "sha256": file_sha256(Path(start))},
+        "engine": engine.model_dump(
+            mode="json", include={"feature_mode", "lab_input", "feature_channels", "seed"}
+        ),
+        "bandwidths": propagation.single.model_dump(
+            mode="json", include={"sigma_feature", "sigma_xy"}
+        ),
+        "initial_weights": None
+        if start is None
+        else {"path": str(start), "sha256": file_sha256(Path(start))},
         "optimizer": "Adam",
     }
 
@@ -241,7 +295,7 @@ def _mean(values: Sequence[float]) -> float | None:
 
 
 def _log_line(history: list[IterationRecord], config: EncoderTrainConfig) -> str:
-    recent = history[-config.log_interval:]
+    recent = history[-config.log_interval :]
     return (
         f"iteration {history[-1].iteration}/{config.iterations} "
         f"loss {_mean([r.loss for r in recent]):.4f} "
@@ -277,8 +331,9 @@ def _metrics(history: list[IterationRecord], initial: float, final: float) -> di
     }
 
 
-def _save_checkpoint(path, encoder, optimizer, scaler, history, initial, config, propagation,
-                     data_hash):
+def _save_checkpoint(
+    path, encoder, optimizer, scaler, history, initial, config, propagation, data_hash
+):
     atomic_save(
         {
             "code_version": code_version(),
@@ -299,7 +354,9 @@ def _restore(path, config, propagation, data_hash, encoder, optimizer, scaler):
     """Load ``path`` into the encoder, optimiser and scaler; refuse other data or settings."""
     checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     saved, current = checkpoint["parameters"], _parameters(config, propagation)
-    changed = sorted(k for k in current if k not in _RESUMABLE_CHANGES and saved.get(k) != current[k])
+    changed = sorted(
+        k for k in current if k not in _RESUMABLE_CHANGES and saved.get(k) != current[k]
+    )
     if checkpoint["data_hash"] != data_hash:
         changed.append("data")
     if changed:

@@ -54,8 +54,10 @@ def assign_pixels(
         band[:rows, :width, 2:dims] = features.view(rows, width, -1)
         band[:rows, :width, dims] = xy.square().sum(-1).view(rows, width)
         band[:rows, :width, dims + 1] = features.square().sum(-1).view(rows, width)
-        tiled = band.view(TILE, tiles_x, TILE, dims + 2).transpose(0, 1).reshape(
-            tiles_x, TILE * TILE, dims + 2
+        tiled = (
+            band.view(TILE, tiles_x, TILE, dims + 2)
+            .transpose(0, 1)
+            .reshape(tiles_x, TILE * TILE, dims + 2)
         )
         pixels, norms = tiled[..., :dims], tiled[..., dims:]
         y_range = source.y[top], source.y[top + rows - 1]

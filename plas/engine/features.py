@@ -161,8 +161,9 @@ class InferenceEncoder:
         self.module, self.dtype, self.autocast = module, dtype, autocast
 
     def __call__(self, xylab: torch.Tensor) -> torch.Tensor:
-        with torch.inference_mode(), torch.autocast(
-            xylab.device.type, dtype=torch.bfloat16, enabled=self.autocast
+        with (
+            torch.inference_mode(),
+            torch.autocast(xylab.device.type, dtype=torch.bfloat16, enabled=self.autocast),
         ):
             return self.module(xylab.to(self.dtype))
 
@@ -187,8 +188,10 @@ def inference_encoder(encoder: nn.Module, precision: str, device: torch.device) 
 def _bf16_supported(device: torch.device) -> bool:
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
-    return device.type == "cpu" and torch.backends.mkldnn.is_available() and bool(
-        torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    return (
+        device.type == "cpu"
+        and torch.backends.mkldnn.is_available()
+        and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     )
 
 

@@ -19,6 +19,7 @@ from torch import nn
 
 from plas.config import PropagationConfig
 from plas.engine.assign import assign_pixels, connected_segments
+from plas.engine.density import conflict_scale
 from plas.engine.ensemble import vote
 from plas.engine.features import (
     FullResolutionFeatures,
@@ -31,7 +32,6 @@ from plas.engine.features import (
     resize_to_processing,
     scaled_point_index,
 )
-from plas.engine.density import conflict_scale
 from plas.engine.grid import grid_for
 from plas.engine.propagate import segment_classes
 from plas.engine.result import UNLABELLED, PropagationResult

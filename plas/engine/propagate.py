@@ -106,7 +106,10 @@ def segment_classes(
         classes[~labelled] = classes[labelled_ids[nearest].cpu().numpy()]
         return classes
     scaled = torch.cat(
-        (segment_centroids(flat_segments, count, source) / member.sigma_xy, means / member.sigma_feature),
+        (
+            segment_centroids(flat_segments, count, source) / member.sigma_xy,
+            means / member.sigma_feature,
+        ),
         dim=1,
     )  # [S, 2 + C_T]: -|a - b|^2 / 2 here is the membership kernel's exponent
     distance = torch.cdist(scaled[unlabelled_ids], scaled[labelled_ids])  # [U, L]
@@ -115,7 +118,11 @@ def segment_classes(
         return classes
     assert survey_classifier is not None, "checked by plas.propagate"
     evidence = _survey_evidence(
-        distance, classes[labelled_ids.cpu().numpy()], means[unlabelled_ids], engine, survey_classifier
+        distance,
+        classes[labelled_ids.cpu().numpy()],
+        means[unlabelled_ids],
+        engine,
+        survey_classifier,
     )
     classes[~labelled] = evidence.argmax(dim=1).cpu().numpy().astype(np.uint8)
     return classes

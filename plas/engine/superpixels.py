@@ -67,7 +67,9 @@ def initial_centres(xy: torch.Tensor, features: torch.Tensor, grid: Grid) -> tor
     batch = features.shape[0]
     cells = grid.cell_of_pixels(features.device)  # [N]
     count = torch.bincount(cells, minlength=grid.num_cells).float()[:, None]  # [K, 1]
-    xy_sum = torch.zeros(grid.num_cells, 2, device=xy.device, dtype=xy.dtype).index_add_(0, cells, xy)
+    xy_sum = torch.zeros(grid.num_cells, 2, device=xy.device, dtype=xy.dtype).index_add_(
+        0, cells, xy
+    )
     feature_sum = torch.zeros(
         batch, grid.num_cells, features.shape[2], device=features.device, dtype=features.dtype
     ).index_add_(1, cells, features)
@@ -155,9 +157,7 @@ def loss_and_gradient(
 
     # Through the logits F_p . (scale S_i) - |S_i|^2 scale / 2:
     # scale * (sum_p g_pi F_p - S_i sum_p g_pi).
-    through_logits = (
-        d_logits.transpose(1, 2) @ features + d_points.transpose(1, 2) @ point_features
-    )
+    through_logits = d_logits.transpose(1, 2) @ features + d_points.transpose(1, 2) @ point_features
     total_d = (d_logits.sum(1) + d_points.sum(1))[..., None]  # [A, K, 1]
     gradient = gradient + scale * (through_logits - centres * total_d)
     return distortion + weight * conflict, distortion, conflict, gradient

@@ -53,7 +53,9 @@ class BenchmarkData:
             )
         for name, image, mask in zip(self.names, self.images, self.masks, strict=True):
             if image.shape[:2] != mask.shape:
-                raise ValueError(f"{name}: image {image.shape[:2]} and mask {mask.shape} differ in size")
+                raise ValueError(
+                    f"{name}: image {image.shape[:2]} and mask {mask.shape} differ in size"
+                )
 
 
 @dataclass
@@ -86,7 +88,9 @@ def run_benchmark(
     registry = registry or MethodRegistry()
     grid_points = grid_points if grid_points is not None else max(points_per_image)
     if grid_points not in points_per_image:
-        raise ValueError(f"the grid's points count {grid_points} is not one of {list(points_per_image)}")
+        raise ValueError(
+            f"the grid's points count {grid_points} is not one of {list(points_per_image)}"
+        )
     grid_count = min(grid_images, len(data.images))
     num_classes = len(data.labelset)
     rows: list[dict[str, object]] = []
@@ -105,7 +109,9 @@ def run_benchmark(
                 began = time.perf_counter()
                 results = method(data.images[chunk], points[chunk])
                 elapsed += time.perf_counter() - began
-                for offset, (result, mask) in enumerate(zip(results, data.masks[chunk], strict=True)):
+                for offset, (result, mask) in enumerate(
+                    zip(results, data.masks[chunk], strict=True)
+                ):
                     matrix += confusion_matrix(result.mask, mask, num_classes)
                     if count == grid_points and start + offset < grid_count:
                         grid_predictions[start + offset][name] = result.mask
@@ -117,11 +123,15 @@ def run_benchmark(
                     f"{row['seconds_per_image']:.3f} s/image"
                 )
     grid_rows = [
-        GridRow(data.names[i], data.images[i], grid_points_of[i], data.masks[i], grid_predictions[i])
+        GridRow(
+            data.names[i], data.images[i], grid_points_of[i], data.masks[i], grid_predictions[i]
+        )
         for i in range(grid_count)
         if grid_points_of
     ]
-    return BenchmarkResult(pd.DataFrame(rows), data.labelset, grid_rows, grid_points if grid_rows else None)
+    return BenchmarkResult(
+        pd.DataFrame(rows), data.labelset, grid_rows, grid_points if grid_rows else None
+    )
 
 
 def _table_row(
@@ -173,13 +183,17 @@ def write_benchmark(result: BenchmarkResult, out_dir: str | Path) -> dict[str, P
     plot_miou_vs_points(result.table, paths["plot"])
     if result.grid_rows:
         paths["grid"] = plot_qualitative_grid(
-            result.grid_rows, result.labelset, out / "grid.png",
+            result.grid_rows,
+            result.labelset,
+            out / "grid.png",
             title=f"{result.grid_points} points per image",
         )
     return paths
 
 
-def downscale_pair(image: np.ndarray, mask: np.ndarray, max_side: int | None) -> tuple[np.ndarray, np.ndarray]:
+def downscale_pair(
+    image: np.ndarray, mask: np.ndarray, max_side: int | None
+) -> tuple[np.ndarray, np.ndarray]:
     """Image (anti-aliased) and mask (nearest, labels stay labels) with the longest side at most
     ``max_side``: 690 gives EilatMixx's 1380x920 tiles at half resolution."""
     shape = working_shape(*mask.shape, max_side)
@@ -222,7 +236,9 @@ def load_benchmark_data(
             continue
         mask_member = mask_of.get(PurePosixPath(member.name).stem)
         if mask_member is None:
-            rejected.append(Rejection(survey.images, member.name, None, "no dense mask with this stem"))
+            rejected.append(
+                Rejection(survey.images, member.name, None, "no dense mask with this stem")
+            )
             continue
         try:
             image = read_image(member.data, max_pixels=catalog.ingest.max_pixels, name=member.uri)

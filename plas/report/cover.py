@@ -35,7 +35,9 @@ def wilson_interval(
     with np.errstate(invalid="ignore", divide="ignore"):
         p = successes / trials
         centre = (p + z * z / (2 * trials)) / (1 + z * z / trials)
-        half = z / (1 + z * z / trials) * np.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials))
+        half = (
+            z / (1 + z * z / trials) * np.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials))
+        )
     return np.clip(centre - half, 0.0, 1.0), np.clip(centre + half, 0.0, 1.0)
 
 
@@ -61,9 +63,12 @@ def image_cover(
     frames = []
     for image in sorted(set(masks) | set(points)):
         mask, image_points = masks.get(image), points.get(image)
-        pixels = missing if mask is None else pd.array(class_counts(mask, num_classes), dtype="Int64")
+        pixels = (
+            missing if mask is None else pd.array(class_counts(mask, num_classes), dtype="Int64")
+        )
         counts = (
-            missing if image_points is None
+            missing
+            if image_points is None
             else pd.array(class_counts(image_points.classes, num_classes), dtype="Int64")
         )
         frames.append(
@@ -118,7 +123,9 @@ def _with_percentages(table: pd.DataFrame, confidence: float) -> pd.DataFrame:
     class_points = table["class_points"].to_numpy(np.float64, na_value=np.nan)
     with np.errstate(invalid="ignore", divide="ignore"):
         table["mask_cover_percent"] = np.where(
-            labelled > 0, 100 * table["mask_pixels"].to_numpy(np.float64, na_value=np.nan) / labelled, np.nan
+            labelled > 0,
+            100 * table["mask_pixels"].to_numpy(np.float64, na_value=np.nan) / labelled,
+            np.nan,
         )
         table["point_cover_percent"] = np.where(points > 0, 100 * class_points / points, np.nan)
     low, high = wilson_interval(class_points, np.where(points > 0, points, 0), confidence)
@@ -127,7 +134,9 @@ def _with_percentages(table: pd.DataFrame, confidence: float) -> pd.DataFrame:
     return table
 
 
-def write_cover(per_image: pd.DataFrame, per_survey: pd.DataFrame, out_dir: str | Path) -> dict[str, Path]:
+def write_cover(
+    per_image: pd.DataFrame, per_survey: pd.DataFrame, out_dir: str | Path
+) -> dict[str, Path]:
     """Parquet (for the pipeline) and CSV (for a spreadsheet) of both tables, plus the plot."""
     from plas.report.figures import plot_cover_by_survey
 
@@ -182,8 +191,12 @@ def stored_cover(
     stored_points = read_points(root, survey)
     points = {
         name_of.get(image_id, image_id): Points(
-            rows=group["row"].to_numpy(), cols=group["column"].to_numpy(), classes=group["class_index"].to_numpy()
+            rows=group["row"].to_numpy(),
+            cols=group["column"].to_numpy(),
+            classes=group["class_index"].to_numpy(),
         )
         for image_id, group in stored_points.groupby("image_id", sort=False)
     }
-    return image_cover(_StoredMasks(root, survey, kind, name_of), points, labelset, survey, confidence)
+    return image_cover(
+        _StoredMasks(root, survey, kind, name_of), points, labelset, survey, confidence
+    )

@@ -67,14 +67,27 @@ def plot_cover_by_survey(per_survey: pd.DataFrame, path: str | Path) -> Path:
     for index, survey in enumerate(surveys):
         rows = per_survey[per_survey["survey"] == survey].set_index("code").reindex(codes)
         offset = x - 0.4 + width * (index + 0.5)
-        axes.bar(offset, rows["mask_cover_percent"].fillna(0), width, label=f"{survey} (mask)", alpha=0.8)
+        axes.bar(
+            offset, rows["mask_cover_percent"].fillna(0), width, label=f"{survey} (mask)", alpha=0.8
+        )
         point = rows["point_cover_percent"].to_numpy(float)
         error = np.vstack(
-            [point - rows["point_ci_low_percent"].to_numpy(float), rows["point_ci_high_percent"].to_numpy(float) - point]
+            [
+                point - rows["point_ci_low_percent"].to_numpy(float),
+                rows["point_ci_high_percent"].to_numpy(float) - point,
+            ]
         )
         if np.isfinite(point).any():
-            axes.errorbar(offset, point, yerr=error, fmt="o", color="black", markersize=3, capsize=2,
-                          label=f"{survey} (points, CI)")
+            axes.errorbar(
+                offset,
+                point,
+                yerr=error,
+                fmt="o",
+                color="black",
+                markersize=3,
+                capsize=2,
+                label=f"{survey} (points, CI)",
+            )
     axes.set_xticks(x, codes, rotation=45, ha="right")
     axes.set_ylabel("cover (%)")
     axes.set_title("Percent cover by survey")
@@ -102,7 +115,9 @@ def plot_disagreement(
     right.set_title(f"where members disagree ({100 * fraction:.1f} % full agreement)")
     for axes in (left, right):
         axes.set_axis_off()
-    figure.colorbar(heat, ax=right, fraction=0.046, pad=0.02, label="1 - agreeing members / members")
+    figure.colorbar(
+        heat, ax=right, fraction=0.046, pad=0.02, label="1 - agreeing members / members"
+    )
     return _save(figure, path)
 
 
@@ -117,7 +132,9 @@ class GridRow:
     predictions: Mapping[str, np.ndarray]
 
 
-def plot_qualitative_grid(rows: Sequence[GridRow], labelset: LabelSet, path: str | Path, title: str = "") -> Path:
+def plot_qualitative_grid(
+    rows: Sequence[GridRow], labelset: LabelSet, path: str | Path, title: str = ""
+) -> Path:
     """Image (with points) | ground truth | each method, one image per row, masks blended."""
     if not rows:
         raise ValueError("a qualitative grid needs at least one image")
@@ -137,8 +154,14 @@ def plot_qualitative_grid(rows: Sequence[GridRow], labelset: LabelSet, path: str
             axes[r, c].set_title(name, fontsize=8)
             axes[r, c].set_axis_off()
     present = sorted(set(np.unique(np.concatenate([row.truth.ravel() for row in rows]))) - {255})
-    handles = [Patch(color=palette[i] / 255.0, label=labelset.names[i]) for i in present if i < len(labelset)]
-    figure.legend(handles=handles, loc="lower center", ncol=min(len(handles), 6), fontsize=8, frameon=False)
+    handles = [
+        Patch(color=palette[i] / 255.0, label=labelset.names[i])
+        for i in present
+        if i < len(labelset)
+    ]
+    figure.legend(
+        handles=handles, loc="lower center", ncol=min(len(handles), 6), fontsize=8, frameon=False
+    )
     if title:
         figure.suptitle(title)
     figure.subplots_adjust(wspace=0.03, hspace=0.15, bottom=0.9 / (len(rows) * panel + 0.9))

@@ -40,7 +40,9 @@ def default_min_distance(shape: tuple[int, int], existing: int, wanted: int) -> 
     return 0.5 * float(np.sqrt(shape[0] * shape[1] / max(existing + wanted, 1)))
 
 
-def lattice(shape: tuple[int, int], count: int = LATTICE_PIXELS) -> tuple[np.ndarray, np.ndarray, int]:
+def lattice(
+    shape: tuple[int, int], count: int = LATTICE_PIXELS
+) -> tuple[np.ndarray, np.ndarray, int]:
     """Rows and columns (int64 [N], row-major) of about ``count`` pixels on a square lattice,
     and its step in pixels."""
     height, width = shape
@@ -49,7 +51,9 @@ def lattice(shape: tuple[int, int], count: int = LATTICE_PIXELS) -> tuple[np.nda
     return rows.ravel().astype(np.int64), cols.ravel().astype(np.int64), step
 
 
-def window_means(features: torch.Tensor, rows: np.ndarray, cols: np.ndarray, size: int) -> torch.Tensor:
+def window_means(
+    features: torch.Tensor, rows: np.ndarray, cols: np.ndarray, size: int
+) -> torch.Tensor:
     """Mean feature [N, C] of the ``size`` x ``size`` window around each pixel (shifted inside
     the image at its border), from [C, H, W]: clusters then follow regions, not pixel noise."""
     _, height, width = features.shape
@@ -70,7 +74,9 @@ def joint_space(
 ) -> torch.Tensor:
     """[x, y] / sigma_xy and feature_weight * T / sigma_feature of pixels with features [N, C]:
     [N, 2 + C], x and y in superpixel-grid units as in the engine."""
-    xy = torch.stack((torch.as_tensor(cols) * grid.x_scale, torch.as_tensor(rows) * grid.y_scale), dim=1)
+    xy = torch.stack(
+        (torch.as_tensor(cols) * grid.x_scale, torch.as_tensor(rows) * grid.y_scale), dim=1
+    )
     return torch.cat((xy.float() / sigma_xy, features * (feature_weight / sigma_feature)), dim=1)
 
 
@@ -127,13 +133,19 @@ def suggest_points(
     """
     features = torch.as_tensor(features).float()
     _, height, width = features.shape
-    radius = default_min_distance((height, width), len(existing), n) if min_distance is None else min_distance
+    radius = (
+        default_min_distance((height, width), len(existing), n)
+        if min_distance is None
+        else min_distance
+    )
     rows, cols, step = lattice((height, width))
     embed = dict(grid=grid_for(height, width, num_superpixels), sigma_xy=sigma_xy,
                  sigma_feature=sigma_feature, feature_weight=feature_weight)  # fmt: skip
     samples = joint_space(rows, cols, window_means(features, rows, cols, step), **embed)  # [N, D]
     point_rows, point_cols = existing.rows.astype(np.int64), existing.cols.astype(np.int64)
-    fixed = joint_space(point_rows, point_cols, window_means(features, point_rows, point_cols, step), **embed)
+    fixed = joint_space(
+        point_rows, point_cols, window_means(features, point_rows, point_cols, step), **embed
+    )
     assigned = _kmeans_new_centres(samples, fixed, n, seed).numpy()
     taken_rows, taken_cols = list(existing.rows), list(existing.cols)
     chosen_rows, chosen_cols = [], []
@@ -143,7 +155,11 @@ def suggest_points(
         spread = ((samples[members] - samples[members].mean(dim=0)) ** 2).sum(dim=1).numpy()
         for member in members[np.argsort(spread, kind="stable")]:
             row, col = rows[member], cols[member]
-            if not taken_rows or np.hypot(np.subtract(taken_rows, row), np.subtract(taken_cols, col)).min() >= radius:
+            if (
+                not taken_rows
+                or np.hypot(np.subtract(taken_rows, row), np.subtract(taken_cols, col)).min()
+                >= radius
+            ):
                 chosen_rows.append(row)
                 chosen_cols.append(col)
                 taken_rows.append(row)

@@ -39,5 +39,11 @@ def agreement_table(agreements: Mapping[str, np.ndarray], num_members: int) -> p
     ]
     return pd.DataFrame(
         rows,
-        columns=["image", "pixels", "full_agreement_fraction", "mean_disagreement", "unlabelled_fraction"],
+        columns=[
+            "image",
+            "pixels",
+            "full_agreement_fraction",
+            "mean_disagreement",
+            "unlabelled_fraction",
+        ],
     )

@@ -84,8 +84,12 @@ def _class_names(catalog: Catalog, surveys: Sequence[Survey]) -> tuple[str, ...]
 
 def _sample(row, mask) -> Sample:
     return Sample(
-        name=row.name, image=row.uri, mask=mask, group=row.group,
-        image_id=row.image_id, survey=row.survey,
+        name=row.name,
+        image=row.uri,
+        mask=mask,
+        group=row.group,
+        image_id=row.image_id,
+        survey=row.survey,
     )
 
 
@@ -98,8 +102,10 @@ def _point_masks(root: str, survey: str, rows: pd.DataFrame) -> dict[str, PointM
     for image_id, group in points[points["image_id"].isin(sizes)].groupby("image_id"):
         height, width = sizes[image_id]
         masks[image_id] = PointMask(
-            height, width,
-            group["row"].to_numpy(np.int64), group["column"].to_numpy(np.int64),
+            height,
+            width,
+            group["row"].to_numpy(np.int64),
+            group["column"].to_numpy(np.int64),
             group["class_index"].to_numpy(np.uint8),
         )
     return masks
@@ -164,7 +170,9 @@ def training_data(catalog: Catalog, *, labels: TrainLabels = "propagated") -> Se
     }
     data = SegmentationData(train, validation, _class_names(catalog, surveys), description)
     return SegmentationData(
-        data.train, data.validation, data.class_names,
+        data.train,
+        data.validation,
+        data.class_names,
         {**description, "dataset_hash": dataset_hash(data)},
     )
 
@@ -201,6 +209,7 @@ def dataset_hash(data: SegmentationData) -> str:
     """SHA-256 over what the model learns from: image ids, splits, mask kinds, class names.
 
     Flows cache training by it: the same images, labels and split give the same hash."""
+
     def identity(sample: Sample) -> list:
         mask = sample.mask
         kind = getattr(mask, "kind", type(mask).__name__)

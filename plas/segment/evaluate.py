@@ -98,9 +98,7 @@ def evaluate_model(
     ground_truth: GroundTruth = "dense masks",
 ) -> EvaluationResult:
     """Scores of an in-memory model over ``samples`` (used for validation while training)."""
-    matrix, images = pooled_confusion(
-        predicted_pairs(model, samples, settings), len(class_names)
-    )
+    matrix, images = pooled_confusion(predicted_pairs(model, samples, settings), len(class_names))
     return evaluation_from_confusion(matrix, images, class_names, ground_truth)
 
 
@@ -167,7 +165,9 @@ def per_class_rows(result: EvaluationResult) -> list[dict]:
                 "accuracy_percent": round(100 * matrix[index, index] / truth_total[index], 2)
                 if present
                 else "",
-                "iou_percent": round(100 * result.scores.per_class_iou[index], 2) if present else "",
+                "iou_percent": round(100 * result.scores.per_class_iou[index], 2)
+                if present
+                else "",
             }
         )
     return rows
@@ -222,8 +222,15 @@ def confusion_figure(result: EvaluationResult, path: Path) -> None:
         for col in range(count):
             if totals[row, 0] > 0 and percent[row, col] >= 0.5:
                 colour = "white" if percent[row, col] > 50 else "black"
-                axes.text(col, row, f"{percent[row, col]:.0f}", ha="center", va="center",
-                          fontsize=8, color=colour)
+                axes.text(
+                    col,
+                    row,
+                    f"{percent[row, col]:.0f}",
+                    ha="center",
+                    va="center",
+                    fontsize=8,
+                    color=colour,
+                )
     figure.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=120)

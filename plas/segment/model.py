@@ -47,7 +47,9 @@ def load_encoder_weights(model: torch.nn.Module, path: str | Path) -> None:
     """
     state = torch.load(path, map_location="cpu", weights_only=True)
     if "encoder.conv1.weight" in state:
-        state = {k.removeprefix("encoder."): v for k, v in state.items() if k.startswith("encoder.")}
+        state = {
+            k.removeprefix("encoder."): v for k, v in state.items() if k.startswith("encoder.")
+        }
     state = {k: v for k, v in state.items() if not k.startswith("fc.")}
     _load_strict(model.encoder, state, path)
 

@@ -94,7 +94,9 @@ def predict_logits(
     counts = torch.zeros(padded.shape[1:], device=device)
     was_training = model.training
     model.eval()
-    for origins, tiles in _tile_batches(padded, tile_h, tile_w, settings.tile_overlap, settings.batch_size):
+    for origins, tiles in _tile_batches(
+        padded, tile_h, tile_w, settings.tile_overlap, settings.batch_size
+    ):
         with autocast(device, settings.precision):
             logits = model(tiles.to(device)).float()  # [B, C, th, tw]
         if logit_sum is None:
@@ -203,8 +205,9 @@ def predict_survey(
             rejections.append(Rejection(row.uri, row.name, None, error.reason))
             continue
         prediction = predict_image(model, image, settings)
-        store.write(survey, row.image_id, prediction.mask, prediction.confidence, attrs,
-                    kind="predicted")
+        store.write(
+            survey, row.image_id, prediction.mask, prediction.confidence, attrs, kind="predicted"
+        )
         written += 1
     return SurveyPredictionReport(
         survey, written, skipped, rejections, time.perf_counter() - started

@@ -193,8 +193,10 @@ def train_segmenter(
         if on_epoch_end is not None:
             on_epoch_end(record)
         if progress.stopped_early:
-            log.info("early stop: no better validation mIoU for %d epochs",
-                     config.early_stopping_patience)
+            log.info(
+                "early stop: no better validation mIoU for %d epochs",
+                config.early_stopping_patience,
+            )
             break
     return _result(out_dir, progress, resumed_from)
 
@@ -236,7 +238,9 @@ def _update(progress: _Progress, record: EpochRecord, config: TrainConfig) -> bo
     else:
         progress.epochs_without_improvement += 1
     patience = config.early_stopping_patience
-    progress.stopped_early = patience is not None and progress.epochs_without_improvement >= patience
+    progress.stopped_early = (
+        patience is not None and progress.epochs_without_improvement >= patience
+    )
     return improved
 
 
@@ -304,7 +308,12 @@ def _rng_state() -> dict[str, Any]:
 
 # Settings that may change between a run and its resumption (more epochs, other loaders ...).
 _RESUMABLE_CHANGES = {
-    "epochs", "early_stopping_patience", "num_workers", "device", "tile_size", "tile_overlap",
+    "epochs",
+    "early_stopping_patience",
+    "num_workers",
+    "device",
+    "tile_size",
+    "tile_overlap",
 }
 
 
@@ -312,7 +321,9 @@ def _restore(path, config, data, model, optimizer, scaler) -> _Progress:
     checkpoint = read_checkpoint(path)
     saved = checkpoint["config"]
     current = config.model_dump(mode="json")
-    changed = sorted(k for k in current if k not in _RESUMABLE_CHANGES and saved.get(k) != current[k])
+    changed = sorted(
+        k for k in current if k not in _RESUMABLE_CHANGES and saved.get(k) != current[k]
+    )
     if changed or checkpoint["num_classes"] != data.num_classes:
         details = [f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in changed]
         if checkpoint["num_classes"] != data.num_classes:

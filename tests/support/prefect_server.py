@@ -97,7 +97,9 @@ class PrefectHarness:
 
     def start_server(self, cwd: Path, timeout_s: float = 180.0) -> None:
         server = self.spawn(
-            "server", [PREFECT, "server", "start", "--host", "127.0.0.1", "--port", str(self.port)], cwd
+            "server",
+            [PREFECT, "server", "start", "--host", "127.0.0.1", "--port", str(self.port)],
+            cwd,
         )
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -109,19 +111,28 @@ class PrefectHarness:
             except httpx.HTTPError:
                 pass
             time.sleep(0.5)
-        raise TimeoutError(f"prefect server not healthy after {timeout_s} s:\n{self.log_tail('server')}")
+        raise TimeoutError(
+            f"prefect server not healthy after {timeout_s} s:\n{self.log_tail('server')}"
+        )
 
     def cli(self, args: list[str], cwd: Path, timeout_s: float = 300.0) -> str:
         """Run a `prefect ...` command to completion; its output, or an error with the output."""
         done = subprocess.run(
-            [PREFECT, *args], cwd=cwd, env=self.env(), capture_output=True, text=True, timeout=timeout_s
+            [PREFECT, *args],
+            cwd=cwd,
+            env=self.env(),
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
         )
         if done.returncode != 0:
             raise RuntimeError(f"prefect {' '.join(args)} failed:\n{done.stdout}\n{done.stderr}")
         return done.stdout + done.stderr
 
     def start_worker(self, pool: str, cwd: Path) -> subprocess.Popen:
-        return self.spawn("worker", [PREFECT, "worker", "start", "--pool", pool, "--type", "process"], cwd)
+        return self.spawn(
+            "worker", [PREFECT, "worker", "start", "--pool", pool, "--type", "process"], cwd
+        )
 
     def flow_run(self, flow_run_id: str) -> dict:
         return httpx.get(f"{self.api_url}/flow_runs/{flow_run_id}", timeout=10).json()
