@@ -15,8 +15,8 @@ mean +- std of mIoU over draws. Rows:
 - ``plas shipped``: the schedule in plas/engine/density.py with the default rule (fitted on all
   folds, so it is not an honest estimate; the cv rows are).
 
-Confusion matrices are cached per (method, count) under ``--cache``, so a rerun (or a run with
-more methods) computes only what is missing. ``--moorea`` adds the held-out point table on the
+Confusion matrices are cached per (method, count) under ``--cache`` (in a folder named by the
+points drawn), so a rerun (or a run with more methods) computes only what is missing. ``--moorea`` adds the held-out point table on the
 Moorea CoralNet export (half of each image's points in, the other half scored, two splits).
 
     python bench/stage_one_cv.py                         # the full table (long: about an hour)
@@ -48,6 +48,7 @@ from plas.baselines.multilevel import (
     superpixel_levels,
 )
 from plas.baselines.registry import MethodRegistry
+from plas.cache_keys import stable_hash
 from plas.config import PropagationConfig
 from plas.engine.density import conflict_scale
 from plas.engine.ensemble import vote
@@ -628,7 +629,10 @@ def main(argv: list[str] | None = None) -> int:
     tiles = load_tiles(eilat, args.max_side, args.limit)
     folds = photo_folds(tiles, args.folds)
     num_classes = len(read_labelset(eilat / "legend.txt", "index_names"))
-    cache = Cache(args.cache / f"side{args.max_side}")
+    # The folder names the points drawn, so results from another sampling rule are never mixed in.
+    first = draw_points(tiles[0], 10, 0)
+    fingerprint = stable_hash(first.rows, first.cols, first.classes)[:10]
+    cache = Cache(args.cache / f"side{args.max_side}-points-{fingerprint}")
 
     def log(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
