@@ -7,7 +7,7 @@ from typing import Literal
 
 import numpy as np
 
-from plas.engine.result import UNLABELLED
+from plas.labels import IGNORE
 
 
 def vote(
@@ -20,7 +20,7 @@ def vote(
     setting is the last member) or to the lowest class index (``lowest_class``, what the
     authors' argmax did silently). Agreement is 0 where the winner is unlabelled.
     """
-    labelled = masks != UNLABELLED  # [M, ...]
+    labelled = masks != IGNORE  # [M, ...]
     agree = ((masks[:, None] == masks[None, :]) & labelled[None, :]).sum(axis=1)  # [M, ...]
     agree = np.where(labelled, agree, 0)
     most = agree.max(axis=0)
@@ -30,6 +30,6 @@ def vote(
         chosen = members - 1 - np.argmax(tied[::-1], axis=0)
         winner = np.take_along_axis(masks, chosen[None], axis=0)[0]
     else:
-        winner = np.where(tied, masks, UNLABELLED).min(axis=0)
-    winner = np.where(most > 0, winner, UNLABELLED).astype(np.uint8)
+        winner = np.where(tied, masks, IGNORE).min(axis=0)
+    winner = np.where(most > 0, winner, IGNORE).astype(np.uint8)
     return winner, most.astype(np.uint8)

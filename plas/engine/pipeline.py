@@ -34,13 +34,14 @@ from plas.engine.features import (
 )
 from plas.engine.grid import grid_for
 from plas.engine.propagate import segment_classes
-from plas.engine.result import UNLABELLED, PropagationResult
+from plas.engine.result import PropagationResult
 from plas.engine.superpixels import PointFeatures, optimise_centres
 from plas.engine.survey import SurveyClassifier
+from plas.labels import IGNORE
 from plas.labels.points import Points
 from plas.seeds import derive_seed
 
-MAX_CLASS = UNLABELLED - 1
+MAX_CLASS = IGNORE - 1
 
 
 def propagate(

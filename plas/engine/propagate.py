@@ -19,8 +19,8 @@ import torch
 
 from plas.config import EngineConfig, MemberConfig
 from plas.engine.features import FullResolutionFeatures
-from plas.engine.result import UNLABELLED
 from plas.engine.survey import SurveyClassifier
+from plas.labels import IGNORE
 
 
 def segment_means(
@@ -82,7 +82,7 @@ def segment_classes(
     count = int(flat.max()) + 1
     fallback_class = engine.fallback_class
     if point_pixels.size == 0:
-        fill = UNLABELLED if fallback_class is None else fallback_class
+        fill = IGNORE if fallback_class is None else fallback_class
         return np.full(count, fill, dtype=np.uint8)
     num_classes = int(point_classes.max()) + 1
     votes = np.bincount(

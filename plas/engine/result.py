@@ -6,8 +6,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-UNLABELLED = 255  # mask value of a pixel no class was propagated to, everywhere in plas
-
 
 @dataclass
 class PropagationResult:
