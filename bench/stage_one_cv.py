@@ -37,15 +37,13 @@ from pathlib import Path
 
 import numpy as np
 
-from plas.baselines.common import points_to_working, resample_nearest
+from plas.baselines.common import points_to_working
 from plas.baselines.feature_nn import feature_space, nearest_in_space
 from plas.baselines.multilevel import (
     MultilevelConfig,
-    join_from_finest,
     level_counts,
-    level_labels,
-    mode_over_levels,
     superpixel_levels,
+    vote_on_levels,
 )
 from plas.baselines.registry import MethodRegistry
 from plas.cache_keys import stable_hash
@@ -256,7 +254,8 @@ def run_baselines(
                 for draw in pending:
                     points = draw_points(tile, count, draw)
                     if method in ("coralseg", "fast-multilevel"):
-                        mask = _multilevel_mask(levels, points, tile.mask.shape, method)
+                        combine = "join" if method == "coralseg" else "mode"
+                        mask = vote_on_levels(levels, points, tile.mask.shape, combine).mask
                     elif method == "feature-xy-nn":
                         mask = nearest_in_space(space, points, tile.mask.shape).mask
                     else:
@@ -270,15 +269,6 @@ def run_baselines(
                     )
         cache.save()
         log(f"baselines @ {count}: {time.perf_counter() - started:.0f} s")
-
-
-def _multilevel_mask(levels: np.ndarray, points: Points, shape, method: str) -> np.ndarray:
-    """CoralSeg / Fast Multilevel on SLIC levels computed once per (tile, count) for all draws
-    (the levels depend on the count, not on where the points fall)."""
-    rows, cols = points_to_working(points, shape, levels.shape[1:])
-    labels = level_labels(levels, rows, cols, points.classes.astype(np.int64))
-    mask = join_from_finest(labels) if method == "coralseg" else mode_over_levels(labels)
-    return resample_nearest(mask, shape)
 
 
 ENCODER_POINTS = 100  # the points-only encoder learns from this many points per training tile

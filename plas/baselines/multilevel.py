@@ -150,6 +150,19 @@ def multilevel(
     start = time.perf_counter()
     levels = superpixel_levels(image, level_counts(len(points), config), config)  # [L, h, w]
     segmented = time.perf_counter()
+    result = vote_on_levels(levels, points, full_shape, combine)
+    result.timings = {"superpixels": segmented - start, "vote": time.perf_counter() - segmented}
+    return result
+
+
+def vote_on_levels(
+    levels: np.ndarray,
+    points: Points,
+    full_shape: tuple[int, int],
+    combine: Literal["join", "mode"],
+) -> PropagationResult:
+    """The labelling half of :func:`multilevel`, on SLIC ``levels`` [L, h, w] already computed:
+    they depend on the image and the number of points only, so one set serves many point draws."""
     rows, cols = points_to_working(points, full_shape, levels.shape[1:])
     labels = level_labels(levels, rows, cols, points.classes.astype(np.int64))  # [L, h, w]
     mask = join_from_finest(labels) if combine == "join" else mode_over_levels(labels)
@@ -158,7 +171,7 @@ def multilevel(
         mask=resample_nearest(mask, full_shape),
         agreement=resample_nearest(agreement, full_shape),
         segments=resample_nearest(levels[:1], full_shape),
-        timings={"superpixels": segmented - start, "vote": time.perf_counter() - segmented},
+        timings={},
     )
 
 
