@@ -10,13 +10,24 @@ once per method and one warm-up image runs first, neither timed (as a long-runni
     python bench/stage_one.py                   # all methods, 47 tiles, 690x460
     python bench/stage_one.py --limit 2         # smoke test
     python bench/stage_one.py --full-res --methods single,ensemble
+    python bench/stage_one.py --methods single,ensemble --compare HEAD --official DIR
+
+``--compare REV`` runs the same methods from a git worktree of REV on the same tiles in the same
+run, and the table adds each one's pixel agreement with today's masks; ``--official DIR`` runs a
+checkout of the authors' code (sgraine/point-label-aware-superpixels) on the first
+``--official-tiles`` tiles (see ``bench/reference_runs.py``). Every row also gives system seconds
+and minor page faults per image (getrusage, the numbers ``/usr/bin/time -v`` prints) and, for
+this code, the encoder's share of the engine time. The first line names the CPU.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import platform
+import resource
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -34,6 +45,9 @@ from plas.labels.labelset import read_labelset
 from plas.labels.masks import read_index_mask, sample_points
 from plas.labels.points import Points
 from plas.metrics import confusion_matrix, scores
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from reference_runs import ReferenceRun, run_official, run_revision, write_tiles  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 HALF_RES = (690, 460)
@@ -93,17 +107,28 @@ def load_tiles(eilat: Path, size: tuple[int, int], limit: int | None, n_points: 
     return tiles
 
 
-def run_method(
-    config: PropagationConfig, tiles: list[Tile], num_classes: int, device: str, batch: int
-) -> tuple[float, float, np.ndarray]:
-    """Wall and CPU seconds per image and the pooled confusion matrix of one method."""
+@dataclass(frozen=True)
+class Measured:
+    """One table row: speed, the process's system time and page faults, the masks."""
+
+    seconds: float  # wall, per image
+    cpu_seconds: float
+    system_seconds: float
+    minor_faults: float
+    encoder_share: float | None  # features phase / engine total; None for other code
+    masks: list[np.ndarray]
+
+
+def run_method(config: PropagationConfig, tiles: list[Tile], device: str, batch: int) -> Measured:
+    """Wall, CPU and system seconds and page faults per image, and the masks of one method."""
     encoder = build_encoder(config.engine, device)
     propagate(tiles[0].image, tiles[0].points, config, device=device, encoder=encoder)
-    pooled = np.zeros((num_classes, num_classes + 1), np.int64)
-    elapsed = cpu = 0.0
+    elapsed = cpu = system = faults = features = total = 0.0
+    masks = []
     for start in range(0, len(tiles), batch):
         chunk = tiles[start : start + batch]
         _synchronise(device)
+        usage = resource.getrusage(resource.RUSAGE_SELF)
         began, began_cpu = time.perf_counter(), time.process_time()
         results = propagate(
             [tile.image for tile in chunk],
@@ -116,9 +141,51 @@ def run_method(
         _synchronise(device)
         elapsed += time.perf_counter() - began
         cpu += time.process_time() - began_cpu
-        for tile, result in zip(chunk, results, strict=True):
-            pooled += confusion_matrix(result.mask, tile.mask, num_classes)
-    return elapsed / len(tiles), cpu / len(tiles), pooled
+        end = resource.getrusage(resource.RUSAGE_SELF)
+        system += end.ru_stime - usage.ru_stime
+        faults += end.ru_minflt - usage.ru_minflt
+        for result in results:
+            masks.append(result.mask)
+            features += result.timings["features"]
+            total += result.timings["total"]
+    n = len(tiles)
+    return Measured(elapsed / n, cpu / n, system / n, faults / n, features / total, masks)
+
+
+def pooled_confusion(masks: list[np.ndarray], tiles: list[Tile], num_classes: int) -> np.ndarray:
+    pooled = np.zeros((num_classes, num_classes + 1), np.int64)
+    for mask, tile in zip(masks, tiles, strict=True):
+        pooled += confusion_matrix(mask, tile.mask, num_classes)
+    return pooled
+
+
+def agreement(masks: list[np.ndarray], reference: list[np.ndarray]) -> float:
+    """Share of pixels on which two sets of masks agree."""
+    same = sum(int((a == b).sum()) for a, b in zip(masks, reference, strict=True))
+    return same / sum(a.size for a in masks)
+
+
+def cpu_model() -> str:
+    """The CPU's model name and the vector units that decide this engine's speed."""
+    name, flags = platform.processor() or "unknown CPU", set()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        for line in cpuinfo.read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                name = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+    wanted = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+    units = ", ".join(flag for flag in wanted if flag in flags) or "none of AVX2/AVX-512/AMX"
+    return f"{name}, {os.cpu_count()} CPUs ({units})"
+
+
+def _measured(run: ReferenceRun) -> Measured:
+    return Measured(
+        run.seconds_per_image, run.cpu_seconds_per_image, run.system_seconds_per_image,
+        run.minor_faults_per_image, None, run.masks,
+    )  # fmt: skip
 
 
 def _synchronise(device: str) -> None:
@@ -142,11 +209,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )  # fmt: skip
     parser.add_argument("--points", type=int, default=300, help="points sampled per image")
     parser.add_argument("--seed", type=int, default=0, help="point-sampling seed")
-    parser.add_argument("--batch", type=int, default=4, help="images per engine call")
+    parser.add_argument(
+        "--batch", type=int, default=1, help="images per engine call (the CPU default is 1)"
+    )
     parser.add_argument("--data", type=Path, help="EilatMixx folder (default: shared data)")
     parser.add_argument(
         "--threads", type=int, help="torch CPU threads (default: torch's choice, one per core)"
     )
+    parser.add_argument("--compare", metavar="REV", help="also run this git revision's code")
+    parser.add_argument("--official", type=Path, metavar="DIR", help="the authors' checkout")
+    parser.add_argument("--official-tiles", type=int, default=3, help="tiles for --official")
     args = parser.parse_args(argv)
     args.size = FULL_RES if args.full_res else HALF_RES
     if args.max_side is None:
@@ -168,26 +240,54 @@ def main(argv: list[str] | None = None) -> int:
     labelset = read_labelset(eilat / "legend.txt", "index_names")
     tiles = load_tiles(eilat, args.size, args.limit, args.points, args.seed)
     width, height = args.size
+    print(cpu_model())
     print(
         f"EilatMixx {width}x{height}, {args.points} points/image (seed {args.seed}), "
         f"device {args.device}, torch threads {torch.get_num_threads()}, batch {args.batch}"
     )
-    print(
-        f"{'method':<30} {'images':>6} {'s/image':>8} {'cpu s/image':>11} "
-        f"{'PA':>6} {'mPA':>6} {'mIoU':>6}"
+    header = (
+        f"{'method':<34} {'images':>6} {'s/image':>8} {'cpu s/image':>11} {'sys s/image':>11} "
+        f"{'faults/image':>12} {'encoder %':>9} {'agree %':>7} {'PA':>6} {'mPA':>6} {'mIoU':>6}"
     )
-    for key in args.methods.split(","):
-        method = METHODS[key]
-        seconds, cpu_seconds, pooled = run_method(
-            method.config(args), tiles, len(labelset), args.device, args.batch
-        )
+    print(header)
+    current: dict[str, list[np.ndarray]] = {}
+
+    def row(label, count, measured, pooled, reference=None):
         result = scores(pooled)
-        label = method.label.format(max_side=args.max_side)
+        share = "" if measured.encoder_share is None else f"{100 * measured.encoder_share:.0f}"
+        agree = "" if reference is None else f"{100 * agreement(measured.masks, reference):.2f}"
         print(
-            f"{label:<30} {len(tiles):>6} {seconds:>8.3f} {cpu_seconds:>11.3f} "
-            f"{100 * result.pa:>6.1f} {100 * result.mpa:>6.1f} {100 * result.miou:>6.1f}",
+            f"{label:<34} {count:>6} {measured.seconds:>8.3f} {measured.cpu_seconds:>11.3f} "
+            f"{measured.system_seconds:>11.3f} {measured.minor_faults:>12.0f} {share:>9} "
+            f"{agree:>7} {100 * result.pa:>6.1f} {100 * result.mpa:>6.1f} "
+            f"{100 * result.miou:>6.1f}",
             flush=True,
         )
+
+    methods = args.methods.split(",")
+    for key in methods:
+        method = METHODS[key]
+        measured = run_method(method.config(args), tiles, args.device, args.batch)
+        current[key] = measured.masks
+        pooled = pooled_confusion(measured.masks, tiles, len(labelset))
+        row(method.label.format(max_side=args.max_side), len(tiles), measured, pooled)
+    if args.compare or args.official:
+        folder = write_tiles(
+            Path(tempfile.mkdtemp(prefix="plas-bench-tiles-")),
+            [t.name for t in tiles], [t.image for t in tiles],
+            [t.mask for t in tiles], [t.points for t in tiles],
+        )  # fmt: skip
+    if args.compare:
+        plain = [m for m in methods if m in ("single", "ensemble")]
+        for key, run in zip(plain, run_revision(args.compare, folder, plain, args.batch)):
+            pooled = pooled_confusion(run.masks, tiles, len(labelset))
+            row(f"{METHODS[key].label} at {args.compare}", len(tiles), _measured(run), pooled,
+                current[key])  # fmt: skip
+    if args.official:
+        run = run_official(args.official, folder, args.official_tiles)
+        some = tiles[: args.official_tiles]
+        pooled = pooled_confusion(run.masks, some, len(labelset))
+        row("authors' code, ensemble", len(some), _measured(run), pooled)
     return 0
 
 

@@ -162,6 +162,7 @@ def propagate_survey(params: PropagateParams) -> PropagationSummary:
             refresh_cache=params.refresh_cache,
         )
         classifier = fit(jobs, config, len(labelset))
+    MaskStore(catalog.storage.root).prepare(params.survey, labelset)
     shards = make_shards(
         catalog, params.survey, jobs, batch_size, overwrite=params.refresh_cache,
         survey_classifier=classifier,

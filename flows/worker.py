@@ -99,5 +99,5 @@ def propagate_shard(shard: Shard) -> list[ImageOutcome]:
     sink = SurveyStore(shard.store_root, shard.survey, shard.mask_attrs, shard.overwrite)
     return propagate_jobs(
         shard.jobs, shard.config, sink, encoder=plugin.encoder, device=plugin.device,
-        batch_size=max(1, len(shard.jobs)), survey_classifier=shard.survey_classifier,
+        survey_classifier=shard.survey_classifier,
     )  # fmt: skip

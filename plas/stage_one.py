@@ -200,12 +200,12 @@ def propagate_jobs(
     *,
     encoder: Any,
     device: str = "cpu",
-    batch_size: int = 4,
+    batch_size: int | None = None,
     on_outcome: Callable[[ImageOutcome], None] | None = None,
     survey_classifier: SurveyClassifier | None = None,
 ) -> list[ImageOutcome]:
     """Propagate and write every job not already in ``sink``, ``batch_size`` images per engine
-    call; one outcome per job. Unreadable images and images the engine refuses are outcomes
+    call (default: the engine's for the device); one outcome per job. Unreadable images and images the engine refuses are outcomes
     (status "quarantined", with the reason), never exceptions. ``survey_classifier``: see
     :func:`fit_jobs_classifier` (the ``survey`` unlabelled rule needs it)."""
     from plas.images import ImageError, read_image
@@ -225,10 +225,13 @@ def propagate_jobs(
             record(ImageOutcome(job.image_id, job.name, "no_points"))
         else:
             pending.append(job)
+    from plas.engine.pipeline import default_batch_size
+
     engine = _Engine(config, encoder, device, survey_classifier)
-    for start in range(0, len(pending), batch_size):
+    per_call = batch_size or default_batch_size(device)
+    for start in range(0, len(pending), per_call):
         loaded = []
-        for job in pending[start : start + batch_size]:
+        for job in pending[start : start + per_call]:
             try:
                 loaded.append((job, read_image(job.uri, name=job.uri)))
             except (ImageError, FileNotFoundError) as error:

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from plas.config import EngineConfig
-from plas.engine.superpixels import _Adam, _Plateau, loss_and_gradient
+from plas.engine.superpixels import _Adam, _Plateau, loss_and_gradient, with_ones
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -65,7 +65,7 @@ def test_each_loss_term_and_gradient_match_the_direct_formula():
     lam = torch.tensor([m[2] for m in members])
     counts = torch.full((3,), classes.shape[1])
     loss, distortion, conflict, gradient = loss_and_gradient(
-        features, points, conflicts, counts, centres, sx, st, lam
+        with_ones(features), with_ones(points), conflicts, counts, centres, sx, st, lam
     )
     for a in range(3):
         live = centres[a].clone().requires_grad_()
@@ -84,8 +84,8 @@ def test_conflict_ignores_padding_and_same_class_pairs():
     same = torch.zeros(1, 6, 6)  # four real points of one class, two padding rows
     padded = torch.cat((points, torch.rand(2, points.shape[1])))[None]
     _, _, conflict, _ = loss_and_gradient(
-        features[None],
-        padded,
+        with_ones(features[None]),
+        with_ones(padded),
         same,
         torch.tensor([4]),
         centres[None],
@@ -98,8 +98,8 @@ def test_conflict_ignores_padding_and_same_class_pairs():
     mixed = torch.zeros(1, 6, 6)
     mixed[0, :4, :4] = (classes[:4, None] != classes[None, :4]).double()
     _, _, padded_conflict, _ = loss_and_gradient(
-        features[None],
-        padded,
+        with_ones(features[None]),
+        with_ones(padded),
         mixed,
         torch.tensor([4]),
         centres[None],
@@ -108,8 +108,8 @@ def test_conflict_ignores_padding_and_same_class_pairs():
         torch.tensor([1000.0]),
     )
     _, _, want, _ = loss_and_gradient(
-        features[None],
-        points[None, :4],
+        with_ones(features[None]),
+        with_ones(points[None, :4]),
         mixed[:, :4, :4],
         torch.tensor([4]),
         centres[None],

@@ -29,6 +29,7 @@ from plas.engine.superpixels import (
     initial_centres,
     loss_and_gradient,
     optimise_centres,
+    with_ones,
 )
 from plas.engine.survey import SurveyClassifier, fit_survey_classifier
 
@@ -107,6 +108,10 @@ def test_encoder_handles_odd_sizes_and_bf16_stays_close_to_fp32():
     assert fp32.shape == (95, 37, 53)
     assert torch.linalg.vector_norm(fp32, dim=0).mean().item() == pytest.approx(1.0, rel=1e-5)
     assert ((bf16 - fp32).norm() / fp32.norm()).item() < 2e-2
+    native_bf16 = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    requested = inference_encoder(encoder, "bf16", torch.device("cpu"))
+    # bf16 only where the CPU computes in it; emulated bf16 is slower than fp32.
+    assert requested.dtype == (torch.bfloat16 if native_bf16 else torch.float32)
     with torch.inference_mode():
         xylab = torch.rand(1, 5, 37, 53)
         folded = inference_encoder(encoder, "fp32", torch.device("cpu"))
@@ -224,8 +229,8 @@ def test_a_point_at_the_origin_counts_in_the_conflict_loss():
     centres = initial_centres(xy, features, grid)
     pixel = torch.cat((xy, features[0]), dim=1)[None]
     _, _, conflict, _ = loss_and_gradient(
-        pixel,
-        torch.cat((points.xy, points.features), -1),
+        with_ones(pixel),
+        with_ones(torch.cat((points.xy, points.features), -1)),
         points.conflicts,
         points.counts,
         centres,

@@ -29,7 +29,7 @@ class MethodRegistry:
     propagation: PropagationConfig = field(default_factory=PropagationConfig)
     multilevel: MultilevelConfig = field(default_factory=MultilevelConfig)
     device: str = "cpu"
-    batch_size: int = 4
+    batch_size: int | None = None  # None: the engine's default for the device
     encoder: object | None = None
     position_weight: float = 1.0  # feature-xy-nn: weight of position against features
 

@@ -67,7 +67,9 @@ def _register_propagate(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--max-side", type=int, help="optimise superpixels on an image downscaled to this side"
     )
-    parser.add_argument("--batch", type=int, default=4, help="images per engine call")
+    parser.add_argument(
+        "--batch", type=int, help="images per engine call (default: 1 on a CPU, 8 on a GPU)"
+    )
     parser.add_argument("--weights", type=Path, help="local encoder state dict (default: random)")
     parser.add_argument("--seed", type=int, default=0, help="engine seed")
     parser.add_argument(
@@ -171,7 +173,7 @@ def propagation_config(args: argparse.Namespace) -> PropagationConfig:
 
 
 def run_propagate(args: argparse.Namespace) -> int:
-    if args.batch < 1:
+    if args.batch is not None and args.batch < 1:
         return _fail("--batch must be at least 1")
     try:
         labelset = load_labelset(args.labelset, args.labelset_format)

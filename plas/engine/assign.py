@@ -27,11 +27,16 @@ def assign_pixels(
 ) -> torch.Tensor:
     """Index of the most probable centre of every pixel for each member: int32 [M, H * W].
 
-    argmax_i mu_pi is the argmax of the linear score F_p . w_i + b_i (:func:`membership_logits`).
-    Each TILE x TILE block of pixels scores only the CANDIDATES centres nearest to it in X, Y.
-    The feature term is <= 0, so an outside centre can only win where its position term alone
-    beats the best candidate's full logit; such pixels (a few %) are scored against every
-    centre. The result is the full argmax, without an [N, K] score tensor per member.
+    argmax_i mu_pi is the argmax of the linear score F_p . w_i + b_i, with w_i = s S_i and
+    b_i = -|S_i|^2 s / 2 (the per-pixel terms of the distance cancel). Each TILE x TILE block of
+    pixels scores only the CANDIDATES centres nearest to it in X, Y. The feature term of a logit
+    is <= 0, so an outside centre can only win where its position term alone beats the best
+    candidate's full logit; such pixels (a few %) are scored against every centre. The result is
+    the full argmax, without an [N, K] score tensor per member.
+
+    Scores are laid out [tile, member x candidate, pixel] so the argmax over candidates runs
+    along a strided axis with the pixels vectorised, and a block's pixels are gathered from the
+    features in one copy (the last block repeats the image's last column as padding).
     ``centres [M, K, 2 + C_T]``, sigmas [M].
     """
     members, k, dims = centres.shape
@@ -42,49 +47,45 @@ def assign_pixels(
     bias = -0.5 * (centres.square() * scale).sum(-1)  # [M, K]
     count = min(CANDIDATES, k)
     width, tiles_x = source.width, math.ceil(source.width / TILE)
-    padded = tiles_x * TILE
-    x_edges = torch.cat((source.x, source.x[-1:].expand(padded - width))).view(tiles_x, TILE)
-    x_range = x_edges.amin(1), x_edges.amax(1)  # [tiles_x] each
-    labels = torch.empty(source.height, width, members, dtype=torch.int32, device=device)
-    band = torch.zeros(TILE, padded, dims + 2, device=device)  # X, Y, T, |X|^2, |T|^2
+    slot_columns = torch.arange(tiles_x * TILE, device=device).clamp_max(width - 1)
+    slot_columns = slot_columns.view(tiles_x, TILE)  # image column of every slot of a block
+    x_range = source.x[slot_columns].amin(1), source.x[slot_columns].amax(1)  # [tiles_x] each
+    member_of = torch.arange(members, device=device)[None, :, None]
+    labels = torch.empty(members, source.height * width, dtype=torch.int32, device=device)
     for start, xy, features in source.bands(rows=TILE):
         rows, top = xy.shape[0] // width, start // width
-        band[rows:] = 0
-        band[:rows, :width, :2] = xy.view(rows, width, 2)
-        band[:rows, :width, 2:dims] = features.view(rows, width, -1)
-        band[:rows, :width, dims] = xy.square().sum(-1).view(rows, width)
-        band[:rows, :width, dims + 1] = features.square().sum(-1).view(rows, width)
-        tiled = (
-            band.view(TILE, tiles_x, TILE, dims + 2)
-            .transpose(0, 1)
-            .reshape(tiles_x, TILE * TILE, dims + 2)
-        )
-        pixels, norms = tiled[..., :dims], tiled[..., dims:]
+        band_rows = torch.arange(rows, device=device)[None, :, None] * width
+        slots = (band_rows + slot_columns[:, None, :]).reshape(-1)  # [tiles_x * rows * TILE]
+        pixel_t = features.index_select(0, slots).view(tiles_x, rows * TILE, -1)
+        pixel_xy = xy.index_select(0, slots).view(tiles_x, rows * TILE, 2)
         y_range = source.y[top], source.y[top + rows - 1]
         gap = _squared_gap(centres[..., :2], x_range, y_range)  # [M, tiles_x, K]
         nearest = gap.topk(min(count + 1, k), dim=-1, largest=False)
         candidates = nearest.indices[..., :count].transpose(0, 1)  # [tiles_x, M, L]
-        member_of = torch.arange(members, device=device)[None, :, None]
+        chosen = weights[member_of, candidates].reshape(tiles_x, members * count, dims)
         scores = torch.baddbmm(
-            bias[member_of, candidates].reshape(tiles_x, 1, members * count),
-            pixels,
-            weights[member_of, candidates].reshape(tiles_x, members * count, dims).transpose(1, 2),
-        ).view(tiles_x, TILE * TILE, members, count)
-        best, local = scores.max(dim=-1)  # [tiles_x, T*T, M]
-        winner = torch.gather(candidates, 2, local.transpose(1, 2)).transpose(1, 2)
+            bias[member_of, candidates].reshape(tiles_x, members * count, 1),
+            chosen[..., 2:],
+            pixel_t.transpose(1, 2),
+        )  # [tiles_x, M * L, pixels]
+        scores.baddbmm_(chosen[..., :2], pixel_xy.transpose(1, 2))
+        best, local = scores.view(tiles_x, members, count, -1).max(dim=2)  # [tiles_x, M, pixels]
+        winner = torch.gather(candidates, 2, local)
         if count < k:
             # The per-pixel terms the scores leave out, to compare with a position-only bound.
-            constant = 0.5 * (norms[..., :1] * inv_xy + norms[..., 1:] * inv_t)  # [tiles_x, T*T, M]
+            xy_norms = pixel_xy.square().sum(-1)[:, None, :]  # [tiles_x, 1, pixels]
+            t_norms = torch.linalg.vector_norm(pixel_t, dim=-1).square_()[:, None, :]
+            constant = 0.5 * (xy_norms * inv_xy[:, None] + t_norms * inv_t[:, None])
             outside = -0.5 * nearest.values[..., count].T * inv_xy  # [tiles_x, M]
-            doubtful = best - constant <= outside[:, None, :] + CERTIFICATE_MARGIN
+            doubtful = best - constant <= outside[..., None] + CERTIFICATE_MARGIN
             for member in range(members):
-                tile, position = torch.nonzero(doubtful[..., member], as_tuple=True)
+                tile, position = torch.nonzero(doubtful[:, member], as_tuple=True)
                 if tile.numel():
-                    full = torch.addmm(bias[member], pixels[tile, position], weights[member].T)
-                    winner[tile, position, member] = full.argmax(-1)
-        untiled = winner.view(tiles_x, TILE, TILE, members).transpose(0, 1)
-        labels[top : top + rows] = untiled.reshape(TILE, padded, members)[:rows, :width].int()
-    return labels.view(-1, members).T
+                    pixel = torch.cat((pixel_xy[tile, position], pixel_t[tile, position]), dim=1)
+                    full = torch.addmm(bias[member], pixel, weights[member].T)
+                    winner[tile, member, position] = full.argmax(-1)
+        labels[:, start + slots] = winner.transpose(0, 1).reshape(members, -1).int()
+    return labels
 
 
 def _squared_gap(

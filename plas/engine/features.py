@@ -186,12 +186,15 @@ def inference_encoder(encoder: nn.Module, precision: str, device: torch.device) 
 
 
 def _bf16_supported(device: torch.device) -> bool:
+    """bf16 only where the hardware computes in it: CUDA, or a CPU with AVX512-BF16 or AMX.
+    oneDNN also accepts bf16 on plain AVX-512 by emulation, which made the encoder 2x slower
+    than fp32 on a Skylake Xeon (measured), so there fp32 is the fast path."""
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
     return (
         device.type == "cpu"
         and torch.backends.mkldnn.is_available()
-        and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        and (torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
     )
 
 

@@ -42,6 +42,14 @@ from plas.labels.points import Points
 from plas.seeds import derive_seed
 
 MAX_CLASS = IGNORE - 1
+CUDA_BATCH_SIZE = 8
+
+
+def default_batch_size(device: str | torch.device) -> int:
+    """Images per engine call when the caller does not say: one on a CPU, where a batch only
+    adds memory traffic (EilatMixx 690x460, ensemble, one thread on a Skylake Xeon: 4.84 s/image
+    at batch 1, 5.76 at batch 4, same masks), and ``CUDA_BATCH_SIZE`` on a GPU."""
+    return CUDA_BATCH_SIZE if torch.device(device).type == "cuda" else 1
 
 
 def propagate(
@@ -51,13 +59,14 @@ def propagate(
     *,
     device: str | torch.device = "cpu",
     encoder: nn.Module | None = None,
-    batch_size: int = 4,
+    batch_size: int | None = None,
     survey_classifier: SurveyClassifier | None = None,
 ) -> PropagationResult | list[PropagationResult]:
     """Dense masks from point labels: one uint8 [H, W, 3] image and its ``Points`` give one
     result; sequences (sizes may differ) give a list in the same order.
 
     ``encoder`` lets a worker build the encoder once (:func:`build_encoder`) for many calls.
+    ``batch_size``: images of one size per engine pass (default :func:`default_batch_size`).
     ``survey_classifier`` is required by ``engine.unlabelled_rule: survey``
     (:func:`plas.engine.survey.fit_survey_classifier`, fitted once per survey).
     Raises ValueError naming the image and point for malformed input.
@@ -71,6 +80,7 @@ def propagate(
         )
     for index, (image, image_points) in enumerate(zip(image_list, point_list, strict=True)):
         _validate(index, image, image_points)
+    batch_size = default_batch_size(device) if batch_size is None else batch_size
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if config.engine.unlabelled_rule == "survey" and survey_classifier is None:

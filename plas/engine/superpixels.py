@@ -20,7 +20,7 @@ ADAM_BETAS = (0.9, 0.999)  # torch.optim.Adam defaults, as the authors use
 ADAM_EPS = 1e-8
 PLATEAU_THRESHOLD = 1e-4  # ReduceLROnPlateau defaults: relative threshold, mode "min"
 PLATEAU_EPS = 1e-8
-LOGIT_RANGE = 30.0  # see floored_softmax
+LOGIT_RANGE = 30.0  # see floored_softmax_
 
 
 @dataclass(frozen=True)
@@ -86,36 +86,89 @@ def feature_scale(
     return torch.where(columns < 2, inv_xy, inv_t)
 
 
-def membership_logits(
-    features: torch.Tensor, centres: torch.Tensor, scale: torch.Tensor
-) -> torch.Tensor:
-    """-|X_p - X_i|^2 / (2 sx^2) - |T_p - T_i|^2 / (2 st^2) up to a constant per pixel, [A, P, K].
+def floored_softmax_(logits: torch.Tensor) -> torch.Tensor:
+    """Softmax over the last axis, in place, with logits more than ``LOGIT_RANGE`` below a
+    row's best raised to that floor: mu changes by < 1e-11, but no subnormal floats (also of
+    products mu_a mu_b) reach the GEMMs, where the CPU runs them ~20x slower."""
+    floor = logits.amax(dim=-1, keepdim=True).sub_(LOGIT_RANGE)
+    torch.maximum(logits, floor, out=logits)
+    return torch._softmax(logits, -1, False, out=logits)
 
-    The dropped |X_p|^2, |T_p|^2 terms cancel in the softmax and the argmax, leaving a linear
-    function of the pixel: one GEMM. ``features [A, P, D]`` (D = 2 + C_T, X and Y first),
-    ``centres [A, K, D]``, ``scale [A, 1, D]`` from :func:`feature_scale`.
+
+class Scratch:
+    """The [A, R, K] tensors of one loss evaluation, allocated once per optimisation and viewed
+    ``[:A]`` at every step: a step then allocates nothing of that size (freed large tensors go
+    back to the OS and fault in again, which cost a quarter of the time in system calls)."""
+
+    def __init__(self, problems: int, rows: int, k: int, device: torch.device) -> None:
+        self.distance = torch.empty(problems, rows, k, device=device)
+        self.mu = torch.empty(problems, rows, k, device=device)
+        self.work = torch.empty(problems, rows, k, device=device)
+
+    def views(self, problems: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.distance[:problems], self.mu[:problems], self.work[:problems]
+
+
+def _memberships(
+    rows: torch.Tensor,
+    centres: torch.Tensor,
+    inv_xy: torch.Tensor,
+    inv_t: torch.Tensor,
+    distance: torch.Tensor,
+    mu: torch.Tensor,
+) -> None:
+    """|F_r - S_k|^2 into ``distance`` and the soft memberships into ``mu`` (both [A, R, K]).
+
+    The logits are -(st |F - S|^2 + (sx - st) |F_xy - S_xy|^2) / 2; dropping what is constant
+    per row (it cancels in the softmax and its floor) leaves st-scaled ``distance``, a constant
+    per centre and a rank-2 product in X, Y: one GEMM of full depth per call.
+    ``rows [A, R, D + 1]`` (X, Y, T, then a column of ones), ``centres [A, K, D]``;
+    ``inv_xy``, ``inv_t`` are 1 / sigma^2 as [A, 1, 1].
     """
-    bias = -0.5 * (centres.square() * scale).sum(-1)  # [A, K]
-    return torch.baddbmm(bias[:, None, :], features, (centres * scale).transpose(1, 2))
+    dims = centres.shape[2]
+    features = rows[..., :dims]
+    torch.add(
+        torch.linalg.vector_norm(features, dim=-1, keepdim=True).square_(),
+        centres.square().sum(-1)[:, None, :],
+        out=distance,
+    )
+    distance.baddbmm_(features, centres.transpose(1, 2), alpha=-2)  # |F - S|^2
+    xy_factor = -0.5 * (inv_xy - inv_t)  # [A, 1, 1]
+    per_centre = xy_factor * centres[:, None, :, :2].square().sum(-1)  # [A, 1, K]
+    torch.addcmul(per_centre, distance, -0.5 * inv_t, out=mu)
+    mu.baddbmm_(rows[..., :2] * (-2 * xy_factor), centres[..., :2].transpose(1, 2))
+    floored_softmax_(mu)
 
 
-def floored_softmax(logits: torch.Tensor) -> torch.Tensor:
-    """Softmax over the last axis, with logits more than ``LOGIT_RANGE`` below a row's best
-    raised to that floor: mu changes by < 1e-11, but no subnormal floats (also of products
-    mu_a mu_b) reach the GEMMs, where the CPU runs them ~20x slower."""
-    floor = logits.amax(dim=-1, keepdim=True) - LOGIT_RANGE
-    return torch.softmax(torch.maximum(logits, floor), dim=-1)
+def _pull(coefficients: torch.Tensor, rows: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+    """sum_r c_rk (F_r - S_k) per centre, [A, K, D]: one GEMM, whose column of ones gives
+    sum_r c_rk. ``coefficients [A, R, K]``, ``rows [A, R, D + 1]``, ``centres [A, K, D]``."""
+    pulled = coefficients.transpose(1, 2) @ rows  # [A, K, D + 1]
+    return pulled[..., :-1].sub_(centres * pulled[..., -1:])
+
+
+def _pull_xy(coefficients: torch.Tensor, rows: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+    """:func:`_pull` of the X, Y columns only, [A, K, 2]."""
+    pulled = coefficients.transpose(1, 2) @ rows[..., [0, 1, -1]]  # [A, K, 3]
+    return pulled[..., :2].sub_(centres[..., :2] * pulled[..., 2:])
+
+
+def with_ones(rows: torch.Tensor) -> torch.Tensor:
+    """``rows [A, R, D]`` with a column of ones appended: the layout the loss takes."""
+    return torch.cat((rows, torch.ones_like(rows[..., :1])), dim=-1)
 
 
 def loss_and_gradient(
-    features: torch.Tensor,
-    point_features: torch.Tensor,
+    rows: torch.Tensor,
+    point_rows: torch.Tensor,
     conflicts: torch.Tensor,
     counts: torch.Tensor,
     centres: torch.Tensor,
     sigma_xy: torch.Tensor,
     sigma_t: torch.Tensor,
     weight: torch.Tensor,
+    scratch: Scratch | None = None,
+    point_scratch: Scratch | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Distortion + lambda * conflict per problem, and its gradient with respect to the centres.
 
@@ -123,43 +176,43 @@ def loss_and_gradient(
     mean over the [N, K] tensor, to which lambda is calibrated). Conflict: mean over all Q x Q
     point pairs of mu_a . mu_b [class_a != class_b] (0 without points).
 
-    The gradient is written out (softmax backward included) rather than taped: two GEMMs and a
-    handful of [A, P, K] passes per step, about half of what autograd spends.
-    ``features [A, P, D]``, ``point_features [A, Q, D]``, ``conflicts [A, Q, Q]`` (symmetric,
-    0 for padding), ``counts [A]``, ``centres [A, K, D]``; sigmas and ``weight`` [A].
+    The gradient is written out (softmax backward included) rather than taped. With g the loss's
+    derivative by the logits, d logit_pk / d S_k = s (F_p - S_k) and d |F_p - S_k|^2 / d S_k =
+    2 (S_k - F_p), so every term is sum_p c_pk (F_p - S_k) with c = s g - 2 mu / (P K): one GEMM
+    over the pixels and one over the points (:func:`_pull`), plus their rank-2 X, Y parts.
+    ``rows [A, P, D + 1]`` and ``point_rows [A, Q, D + 1]`` (:func:`with_ones`), ``conflicts
+    [A, Q, Q]`` (symmetric, 0 for padding), ``counts [A]``, ``centres [A, K, D]``; sigmas and
+    ``weight`` [A]; scratch for the pixels and for the points (:class:`Scratch`; fresh if None).
     Returns ``(loss [A], distortion [A], conflict [A], gradient [A, K, D])``.
     """
-    pixels, k = features.shape[1], centres.shape[1]
-    scale = feature_scale(centres, sigma_xy, sigma_t)  # [A, 1, D]
-    both = torch.cat((centres * scale, centres), dim=1).transpose(1, 2)  # [A, D, 2K]
-    products = features @ both  # [A, P, 2K]: scaled and plain F_p . S_i
-    bias = -0.5 * (centres.square() * scale).sum(-1)  # [A, K]
-    mu = floored_softmax(products[..., :k] + bias[:, None, :])  # [A, P, K]
-    distance = (
-        features.square().sum(-1, keepdim=True)
-        + centres.square().sum(-1)[:, None, :]
-        - 2 * products[..., k:]
-    )  # |F_p - S_i|^2, [A, P, K]
-    weighted = mu * distance
+    problems, pixels = rows.shape[:2]
+    k = centres.shape[1]
     norm = pixels * k
-    distortion = weighted.sum(dim=(1, 2)) / norm
-    # d distortion / d logits = mu (d - E_mu[d]) / (P K), the softmax backward.
-    d_logits = (weighted - mu * weighted.sum(-1, keepdim=True)) / norm  # [A, P, K]
-    pulled = mu.transpose(1, 2) @ features  # [A, K, D]
-    gradient = 2 / norm * (centres * mu.sum(1)[..., None] - pulled)
+    scratch = scratch or Scratch(problems, pixels, k, rows.device)
+    point_scratch = point_scratch or Scratch(problems, point_rows.shape[1], k, rows.device)
+    inv_xy = (1 / sigma_xy.square()).to(rows.dtype)[:, None, None]
+    inv_t = (1 / sigma_t.square()).to(rows.dtype)[:, None, None]
+    distance, mu, work = scratch.views(problems)
+    _memberships(rows, centres, inv_xy, inv_t, distance, mu)
+    weighted = torch.mul(mu, distance, out=work)  # [A, P, K]
+    row_totals = weighted.sum(-1, keepdim=True)  # [A, P, 1]
+    distortion = row_totals.sum(dim=(1, 2)) / norm
+    # The softmax backward of the distortion, times P K: mu (d - E_mu[d]).
+    d_logits = weighted.addcmul_(mu, row_totals, value=-1)
+    xy_part = _pull_xy(d_logits, rows, centres).mul_((inv_xy - inv_t) / norm)
+    # c = (st d_logits - 2 mu) / (P K), as st / (P K) (d_logits - 2 mu / st).
+    gradient = _pull(d_logits.addcmul_(mu, -2 / inv_t), rows, centres).mul_(inv_t / norm)
+    gradient[..., :2] += xy_part
 
-    mu_points = floored_softmax(membership_logits(point_features, centres, scale))  # [A, Q, K]
-    pairs = counts.to(mu.dtype).square().clamp_min(1)[:, None, None]
+    _, mu_points, _ = point_scratch.views(problems)
+    _memberships(point_rows, centres, inv_xy, inv_t, point_scratch.distance[:problems], mu_points)
+    pairs = counts.to(mu_points.dtype).square().clamp_min(1)[:, None, None]
     conflict_pull = conflicts @ mu_points / pairs  # [A, Q, K]
     conflict = (conflict_pull * mu_points).sum(dim=(1, 2))
     g_points = 2 * weight[:, None, None] * conflict_pull  # d (lambda conflict) / d mu_points
     d_points = mu_points * (g_points - (g_points * mu_points).sum(-1, keepdim=True))
-
-    # Through the logits F_p . (scale S_i) - |S_i|^2 scale / 2:
-    # scale * (sum_p g_pi F_p - S_i sum_p g_pi).
-    through_logits = d_logits.transpose(1, 2) @ features + d_points.transpose(1, 2) @ point_features
-    total_d = (d_logits.sum(1) + d_points.sum(1))[..., None]  # [A, K, 1]
-    gradient = gradient + scale * (through_logits - centres * total_d)
+    gradient += _pull(d_points, point_rows, centres).mul_(inv_t)
+    gradient[..., :2] += _pull_xy(d_points, point_rows, centres).mul_(inv_xy - inv_t)
     return distortion + weight * conflict, distortion, conflict, gradient
 
 
@@ -201,7 +254,21 @@ def optimise_centres(
     x_max, y_max = (grid.width - 1) * grid.x_scale, (grid.height - 1) * grid.y_scale
 
     flat_features = features.reshape(-1, features.shape[2])  # [B N, C_T]
-    point_features = torch.cat((points.xy, points.features), dim=-1)  # [B, Q, D]
+    point_rows = with_ones(torch.cat((points.xy, points.features), dim=-1))  # [B, Q, D + 1]
+    k, dims = centres.shape[1:]
+    per_step = draws.shape[2]
+    rows = torch.ones(problems, per_step, dims + 1, device=device)  # the last column stays 1
+    scratch = Scratch(problems, per_step, k, device)
+    point_scratch = Scratch(problems, point_rows.shape[1], k, device)
+
+    def loss_of(active: torch.Tensor, live: torch.Tensor, pixels: torch.Tensor):
+        images = image_of[active]
+        drawn = _gather_rows(xy, flat_features, images, pixels, num_pixels, rows[: len(active)])
+        return loss_and_gradient(
+            drawn, point_rows[images], points.conflicts[images], points.counts[images], live,
+            sigma_xy[active], sigma_t[active], weight[active], scratch, point_scratch,
+        )  # fmt: skip
+
     adam = _Adam(centres)
     plateau = _Plateau(problems, config, device)
     best = centres.clone()
@@ -215,17 +282,7 @@ def optimise_centres(
             centres[:, :, 0].clamp_(0, x_max)
             centres[:, :, 1].clamp_(0, y_max)
         live = centres[active]  # [A, K, D], a copy
-        images = image_of[active]
-        loss, _, _, gradient = loss_and_gradient(
-            _drawn_features(xy, flat_features, images, draws[active, step - 1], num_pixels),
-            point_features[images],
-            points.conflicts[images],
-            points.counts[images],
-            live,
-            sigma_xy[active],
-            sigma_t[active],
-            weight[active],
-        )
+        loss, _, _, gradient = loss_of(active, live, draws[active, step - 1])
         improved = loss < best_loss[active]
         best[active[improved]] = live[improved]
         best_loss[active] = torch.minimum(best_loss[active], loss)
@@ -233,33 +290,27 @@ def optimise_centres(
         plateau.step(active, loss)
         evaluated[active] = step
     all_problems = torch.arange(problems, device=device)
-    final_loss = loss_and_gradient(
-        _drawn_features(xy, flat_features, image_of, draws[all_problems, evaluated], num_pixels),
-        point_features[image_of],
-        points.conflicts[image_of],
-        points.counts[image_of],
-        centres,
-        sigma_xy,
-        sigma_t,
-        weight,
-    )[0]
+    final_loss = loss_of(all_problems, centres, draws[all_problems, evaluated])[0]
     final_is_best = final_loss < best_loss
     best[final_is_best] = centres[final_is_best]
     return best.reshape(batch, num_members, *best.shape[1:])
 
 
-def _drawn_features(
+def _gather_rows(
     xy: torch.Tensor,
     flat_features: torch.Tensor,
     images: torch.Tensor,
     pixels: torch.Tensor,
     num_pixels: int,
+    out: torch.Tensor,
 ) -> torch.Tensor:
-    """[X, Y, T] of the drawn ``pixels [A, P]`` of each problem's image ``images [A]``, from
-    ``xy [N, 2]`` and ``flat_features [B * N, C_T]``: float [A, P, D]."""
+    """[X, Y, T] of the drawn ``pixels [A, P]`` of each problem's image ``images [A]`` into
+    ``out [A, P, D + 1]`` (its last column is left as it is), from ``xy [N, 2]`` and
+    ``flat_features [B * N, C_T]``."""
     flat = (images[:, None] * num_pixels + pixels).reshape(-1)
-    pixel_t = flat_features.index_select(0, flat).view(*pixels.shape, -1)
-    return torch.cat((xy[pixels], pixel_t), dim=-1)
+    out[..., :2] = xy[pixels]
+    out[..., 2:-1] = flat_features.index_select(0, flat).view(*pixels.shape, -1)
+    return out
 
 
 def _pixel_draws(

@@ -205,6 +205,14 @@ class MaskStore:
                 continue
         return self.group[path]  # type: ignore[return-value]
 
+    def prepare(self, survey: str, labelset: LabelSet | None, *, kind: str = "propagated") -> None:
+        """Create the store and the survey's group once, before many writers start: two
+        processes that both find no store and create it race (on S3 one of them fails with
+        ContainsGroupError), while opening an existing store is safe."""
+        self._ensure_survey_group(
+            kind, _check_name("survey", survey), None if labelset is None else _jsonable(labelset)
+        )
+
     def _ensure_survey_group(self, kind: str, survey: str, labelset: Any) -> None:
         group = self._require_group(f"{kind}/{survey}")
         if labelset is not None and group.attrs.get("labelset") != labelset:
