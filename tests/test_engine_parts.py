@@ -13,6 +13,7 @@ from plas.engine.assign import CANDIDATES, assign_pixels, connected_segments
 from plas.engine.ensemble import vote
 from plas.engine.features import (
     FullResolutionFeatures,
+    banded_ssn_forward,
     build_encoder,
     inference_encoder,
     pixel_features,
@@ -430,3 +431,17 @@ def test_density_schedule_is_monotone_documented_and_fixed_means_one():
         assert density.conflict_scale(points) == pytest.approx(factor)
         assert f"{factor:g}" in density.__doc__
     assert {density.conflict_scale(n, "fixed") for n in counts} == {1.0}
+
+
+@pytest.mark.parametrize("shape", [(37, 53), (33, 65), (64, 40)])
+def test_banded_last_stage_equals_the_whole_encoder(shape):
+    """The CPU runs conv7 and both upsamplings in bands of rows; every value must be the one the
+    whole-image forward gives up to float rounding (oneDNN may sum a thin band in another
+    order), whatever the band height (odd sizes pool to ceil(H / 2))."""
+    fast = inference_encoder(build_encoder(EngineConfig()), "fp32", torch.device("cpu"))
+    xylab = torch.rand(1, 5, *shape).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        whole = fast.module(xylab)
+        for band_rows in (1, 3, 8, 1000):
+            banded = banded_ssn_forward(fast.module, xylab, band_rows)
+            torch.testing.assert_close(banded, whole, rtol=1e-5, atol=1e-6)

@@ -22,6 +22,7 @@ from plas.labels.points import Points
 
 XYLAB_CHANNELS = 5
 HIDDEN_CHANNELS = 64
+CPU_BAND_ROWS = 32  # rows of the encoder's last stage per band on a CPU (a GPU runs it whole)
 
 # sRGB (D65) -> XYZ, and the D65 2-degree white point: the constants skimage.color.rgb2lab uses.
 _XYZ_FROM_RGB = (
@@ -155,17 +156,72 @@ def load_encoder_state(path: Path, encoder: nn.Module) -> dict[str, torch.Tensor
 
 class InferenceEncoder:
     """An encoder ready to run: ``module`` takes ``dtype`` input; ``autocast`` says whether to
-    wrap it in bf16 autocast (only for modules we cannot cast ourselves)."""
+    wrap it in bf16 autocast (only for modules we cannot cast ourselves). An SSN encoder runs
+    its full-resolution last stage in bands of ``band_rows`` rows (:func:`banded_ssn_forward`);
+    None runs it whole."""
 
-    def __init__(self, module: nn.Module, dtype: torch.dtype, autocast: bool) -> None:
+    def __init__(
+        self, module: nn.Module, dtype: torch.dtype, autocast: bool, band_rows: int | None = None
+    ) -> None:
         self.module, self.dtype, self.autocast = module, dtype, autocast
+        self.band_rows = band_rows
 
     def __call__(self, xylab: torch.Tensor) -> torch.Tensor:
         with (
             torch.inference_mode(),
             torch.autocast(xylab.device.type, dtype=torch.bfloat16, enabled=self.autocast),
         ):
-            return self.module(xylab.to(self.dtype))
+            if self.band_rows is None:
+                return self.module(xylab.to(self.dtype))
+            return banded_ssn_forward(self.module, xylab.to(self.dtype), self.band_rows)
+
+
+def banded_ssn_forward(encoder: SSNEncoder, xylab: torch.Tensor, band_rows: int) -> torch.Tensor:
+    """``encoder(xylab)``, with the last stage (both upsamplings, the 197-channel concatenation
+    and conv7) computed ``band_rows`` rows at a time into one output, channels_last.
+
+    That stage allocated about 530 MB per 690x460 image, which the allocator maps fresh and the
+    kernel faults in page by page (about 130,000 faults and a fifth of the engine's time in
+    system calls on 2 cores); bands of a few MB are reused from the heap and stay in cache.
+    Each band reads its inputs with a one-row halo; an upsampled band comes from a slice of the
+    low-resolution map with ``F.interpolate``'s own scale factor, so every value it keeps is the
+    whole image's (the slice's clamped edge rows fall in the halo and are dropped).
+    """
+    batch, _, height, width = xylab.shape
+    conv2 = encoder.conv2_bn_relu_layer(encoder.conv1_bn_relu_layer(xylab))
+    conv4 = encoder.conv4_bn_relu_layer(encoder.pool_conv3_bn_relu_layer(conv2))
+    conv6 = encoder.conv6_bn_relu_layer(encoder.pool_conv5_bn_relu_layer(conv4))
+    last = encoder.conv7_relu_layer
+    out = torch.empty(
+        batch, last.conv.out_channels, height, width, dtype=xylab.dtype, device=xylab.device
+    ).contiguous(memory_format=torch.channels_last)
+    for top in range(0, height, band_rows):
+        bottom = min(top + band_rows, height)
+        low, high = max(top - 1, 0), min(bottom + 1, height)  # the conv's one-row halo
+        stacked = torch.cat(
+            (
+                xylab[:, :, low:high],
+                conv2[:, :, low:high],
+                _upsampled_rows(conv4, 2, low, high, width),
+                _upsampled_rows(conv6, 4, low, high, width),
+            ),
+            dim=1,
+        )
+        band = last(stacked)  # rows low..high-1; those outside top..bottom-1 saw false edges
+        out[:, :, top:bottom] = band[:, :, top - low : bottom - low]
+    return out
+
+
+def _upsampled_rows(
+    low_res: torch.Tensor, factor: int, top: int, bottom: int, width: int
+) -> torch.Tensor:
+    """Rows ``top..bottom-1`` (and the first ``width`` columns) of ``F.interpolate(low_res,
+    scale_factor=factor, mode="bilinear")``, from the source rows they need plus one each side."""
+    first = max(top // factor - 1, 0)
+    last = min((bottom - 1) // factor + 2, low_res.shape[2])
+    up = F.interpolate(low_res[:, :, first:last], scale_factor=factor, mode="bilinear")
+    offset = first * factor
+    return up[:, :, top - offset : bottom - offset, :width]
 
 
 def inference_encoder(encoder: nn.Module, precision: str, device: torch.device) -> InferenceEncoder:
@@ -182,7 +238,8 @@ def inference_encoder(encoder: nn.Module, precision: str, device: torch.device) 
             layer.conv = fuse_conv_bn_eval(layer.conv, layer.batchnorm)
             layer.batchnorm = nn.Identity()
     fast = fast.to(device=device, dtype=dtype, memory_format=torch.channels_last)
-    return InferenceEncoder(fast, dtype, autocast=False)
+    band_rows = None if device.type == "cuda" else CPU_BAND_ROWS
+    return InferenceEncoder(fast, dtype, autocast=False, band_rows=band_rows)
 
 
 def _bf16_supported(device: torch.device) -> bool:
@@ -214,7 +271,9 @@ def encode(
         features = encoder(xylab).permute(0, 2, 3, 1).float()  # [B, H, W, C_T]
     features = features.reshape(batch, grid.height * grid.width, -1)
     norm = torch.linalg.vector_norm(features, dim=-1).mean(dim=1)  # [B]
-    return features / torch.where(norm > 0, norm, torch.ones_like(norm))[:, None, None]
+    divisor = torch.where(norm > 0, norm, torch.ones_like(norm))[:, None, None]
+    with torch.inference_mode():  # the encoder's output is an inference tensor
+        return features.div_(divisor)  # in place: only this function's intermediates change
 
 
 def processing_size(height: int, width: int, max_side: int | None) -> tuple[int, int]:
