@@ -194,3 +194,30 @@ def test_parquet_schema_version_and_dictionary_codes(tmp_path):
     assert back["annotator"].tolist() == [None, "x"]
     assert parquet.read_points(tmp_path, "other").empty
     assert not list(Path(tmp_path).rglob(".tmp-*"))
+
+
+def test_prepared_store_is_only_opened_by_writers(tmp_path):
+    """The flow creates the store and the survey group once, before its shards start; writers
+    then only open it (two writers both creating a fresh store race, on S3 fatally)."""
+    root = str(tmp_path)
+    store = MaskStore(root)
+    store.prepare("reef", LABELS)
+    root_meta = tmp_path / "masks.zarr" / "zarr.json"
+    survey_meta = tmp_path / "masks.zarr" / "propagated" / "reef" / "zarr.json"
+    before = {
+        path: (path.read_bytes(), path.stat().st_mtime_ns) for path in (root_meta, survey_meta)
+    }
+    assert json.loads(survey_meta.read_text())["attributes"]["labelset"]["codes"] == list(
+        LABELS.codes
+    )
+    with (
+        LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=":0")
+        as cluster,
+        Client(cluster) as client,
+    ):  # fmt: skip
+        client.gather(client.map(_write_one, [root] * 6, list(range(6))))
+    after = {
+        path: (path.read_bytes(), path.stat().st_mtime_ns) for path in (root_meta, survey_meta)
+    }
+    assert after == before
+    assert all(MaskStore(root).has("reef", image_id(seed)) for seed in range(6))

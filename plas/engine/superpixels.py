@@ -149,8 +149,8 @@ def _pull(coefficients: torch.Tensor, rows: torch.Tensor, centres: torch.Tensor)
 
 def _pull_xy(coefficients: torch.Tensor, rows: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
     """:func:`_pull` of the X, Y columns only, [A, K, 2]."""
-    pulled = coefficients.transpose(1, 2) @ rows[..., [0, 1, -1]]  # [A, K, 3]
-    return pulled[..., :2].sub_(centres[..., :2] * pulled[..., 2:])
+    pulled = coefficients.transpose(1, 2) @ rows[..., :2]  # [A, K, 2]
+    return pulled.sub_(centres[..., :2] * coefficients.sum(1)[..., None])
 
 
 def with_ones(rows: torch.Tensor) -> torch.Tensor:

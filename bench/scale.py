@@ -1,0 +1,250 @@
+"""Scale: the whole Stage One pipeline (`plas run --no-train`) on 8, 100 and 1,000 demo images.
+
+For each size, a fresh storage root and the same warm Dask cluster (N single-thread workers,
+as a long-running deployment keeps one): the run's wall time; the engine's seconds per image
+measured on the workers, and in a separate process on the same images at one thread; the
+orchestration overhead, (wall x workers - engine seconds on the workers) / engine seconds,
+which counts ingest, reading and writing, Dask and Prefect; the flow process's peak RSS (reset
+before each run); an unchanged rerun; and, at the largest size, the survey grown by 10 %.
+After every run the store must hold one complete mask per image and the points table every
+point row of the export. Prints one table.
+
+The demo generator draws one image in a third of a second, so the survey is made of
+``--distinct`` generated images, each repeated with one pixel changed: every image has its
+own content hash (the pipeline's image id) and its own mask.
+
+    .venv/bin/python bench/scale.py [--sizes 8,100,1000] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from PIL import Image
+
+REPO = Path(__file__).resolve().parents[1]
+SURVEY = "scale"
+
+
+def make_archive(folder: Path, images: int, distinct: int) -> Path:
+    """``images`` demo images (``distinct`` drawn, the rest copies with one pixel changed), their
+    masks and one CoralNet point export."""
+    from plas.demo import write_demo_survey
+
+    base = write_demo_survey(folder / "base", n_images=distinct)
+    points = pd.read_csv(base / "points.csv")
+    for sub in ("images", "masks"):
+        (folder / sub).mkdir(parents=True, exist_ok=True)
+    tables = []
+    for index in range(images):
+        source = f"demo_{index % distinct:03d}.png"
+        name = f"img_{index:05d}.png"
+        pixels = np.array(Image.open(base / "images" / source))
+        pixels[0, 0] = [index % 256, (index // 256) % 256, 7]  # a content hash of its own
+        Image.fromarray(pixels).save(folder / "images" / name)
+        shutil.copy(base / "masks" / source, folder / "masks" / name)
+        tables.append(points[points.Name == source].assign(Name=name))
+    pd.concat(tables).to_csv(folder / "points.csv", index=False)
+    shutil.copy(base / "labelset.csv", folder / "labelset.csv")
+    return folder
+
+
+def subset(archive: Path, folder: Path, images: int) -> Path:
+    """The first ``images`` of the archive as a survey folder (hard links) with a catalog."""
+    for sub in ("images", "masks"):
+        (folder / sub).mkdir(parents=True, exist_ok=True)
+    names = sorted(p.name for p in (archive / "images").iterdir())[:images]
+    for name in names:
+        for sub in ("images", "masks"):
+            target = folder / sub / name
+            if not target.exists():
+                os.link(archive / sub / name, target)
+    points = pd.read_csv(archive / "points.csv")
+    points[points.Name.isin(names)].to_csv(folder / "points.csv", index=False)
+    shutil.copy(archive / "labelset.csv", folder / "labelset.csv")
+    return folder
+
+
+def write_catalog(survey: Path, root: Path, workers: int) -> Path:
+    path = survey / "catalog.yaml"
+    path.write_text(
+        textwrap.dedent(
+            f"""\
+            storage: {{root: {root}}}
+            surveys:
+              - id: {SURVEY}
+                images: {survey / "images"}
+                points: {{format: coralnet, path: {survey / "points.csv"}}}
+                labelset: {{format: coralnet, path: {survey / "labelset.csv"}}}
+                masks: {{format: index_png, path: {survey / "masks"}, ignore: 255}}
+            dataset: {{train: [{SURVEY}], evaluate: [{SURVEY}]}}
+            compute: {{n_workers: {workers}}}
+            """
+        )
+    )
+    return path
+
+
+def reset_peak_rss() -> None:
+    """Linux: start this process's peak RSS (VmHWM) again from its current RSS."""
+    Path("/proc/self/clear_refs").write_text("5")
+
+
+def peak_rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def run_pipeline(catalog: Path) -> tuple[float, dict, float]:
+    """(wall seconds, the propagation summary, peak RSS MB) of one `plas run --no-train`."""
+    from plas_flows.params import ReprocessParams
+    from plas_flows.reprocess import reprocess_archive
+
+    reset_peak_rss()
+    started = time.perf_counter()
+    result = reprocess_archive(ReprocessParams(catalog=str(catalog), train=False))
+    return time.perf_counter() - started, result["propagation"][SURVEY], peak_rss_mb()
+
+
+def check_complete(catalog: Path, images: int) -> None:
+    """One complete mask per image and every exported point row in the points table."""
+    from plas.catalog import load_catalog
+    from plas.store import parquet
+    from plas.store.masks import MaskStore
+
+    root = load_catalog(catalog).storage.root
+    ids = parquet.read_images(root, SURVEY)["image_id"]
+    store = MaskStore(root)
+    missing = [i for i in ids if not store.has(SURVEY, i)]
+    exported = len(pd.read_csv(catalog.parent / "points.csv"))
+    stored = len(parquet.read_points(root, SURVEY))
+    if len(ids) != images or missing or stored != exported:
+        raise SystemExit(
+            f"{catalog}: {len(ids)} of {images} images catalogued, {len(missing)} masks "
+            f"missing, {stored} of {exported} point rows stored"
+        )
+
+
+def engine_alone(survey: Path, images: int) -> float:
+    """Seconds per image of plas.propagate at one thread, in a fresh process, on the first
+    ``images`` images of the survey (one warm-up first, as a worker has)."""
+    code = textwrap.dedent(
+        f"""\
+        import sys, time
+        import numpy as np, pandas as pd, torch
+        from PIL import Image
+        from plas import propagate
+        from plas.config import PropagationConfig
+        from plas.engine.features import build_encoder
+        from plas.labels.labelset import read_labelset
+        from plas.labels.points import Points
+        torch.set_num_threads(1)
+        folder = {str(survey)!r}
+        codes = list(read_labelset(folder + "/labelset.csv", "coralnet").codes)
+        table = pd.read_csv(folder + "/points.csv")
+        names = sorted(table.Name.unique())[: {images} + 1]
+        images, points = [], []
+        for name in names:
+            rows = table[table.Name == name]
+            images.append(np.array(Image.open(folder + "/images/" + name).convert("RGB")))
+            classes = rows.Label.map(codes.index).to_numpy(np.int32)
+            points.append(Points(rows.Row.to_numpy(np.int32), rows.Column.to_numpy(np.int32),
+                                 classes))
+        config = PropagationConfig()
+        encoder = build_encoder(config.engine)
+        propagate(images[0], points[0], config, encoder=encoder)
+        started = time.perf_counter()
+        propagate(images[1:], points[1:], config, encoder=encoder)
+        print((time.perf_counter() - started) / (len(images) - 1))
+        """
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], check=True, capture_output=True, text=True
+    ).stdout
+    return float(out.split()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sizes", default="8,100,1000")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--distinct", type=int, default=110, help="images actually generated")
+    parser.add_argument("--engine-images", type=int, default=8, help="for the in-process engine")
+    args = parser.parse_args()
+    sizes = [int(s) for s in args.sizes.split(",")]
+    grown = sizes[-1] + sizes[-1] // 10
+    work = Path(tempfile.mkdtemp(prefix="plas-bench-scale-"))
+    os.environ.setdefault("PREFECT_HOME", str(work / "prefect"))
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("DO_NOT_TRACK", "1")
+    started = time.perf_counter()
+    archive = make_archive(work / "archive", grown, min(args.distinct, grown))
+    print(f"archive of {grown} images made in {time.perf_counter() - started:.0f} s", flush=True)
+
+    from distributed import Client, LocalCluster
+
+    from plas_flows import runtime
+
+    rows = []
+    with (
+        LocalCluster(
+            n_workers=args.workers, threads_per_worker=1, processes=True,
+            dashboard_address=None, env={"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
+        ) as cluster,
+        Client(cluster),
+    ):  # fmt: skip
+        os.environ[runtime.SCHEDULER_ENV] = cluster.scheduler_address
+        warm = write_catalog(subset(archive, work / "warm", 2), work / "warm-root", args.workers)
+        run_pipeline(warm)  # workers import torch and build the encoder once, as in service
+        for size in sizes:
+            survey = subset(archive, work / f"survey-{size}", size)
+            catalog = write_catalog(survey, work / f"root-{size}", args.workers)
+            wall, summary, rss = run_pipeline(catalog)
+            check_complete(catalog, size)
+            rerun, again, _ = run_pipeline(catalog)
+            assert again["computed"] == 0, again
+            grown_wall = grown_computed = None
+            if size == sizes[-1]:
+                survey = subset(archive, survey, grown)  # the same folder, 10 % more images
+                grown_wall, bigger, _ = run_pipeline(catalog)
+                grown_computed = bigger["computed"]
+                check_complete(catalog, grown)
+            engine_workers = summary["engine_seconds_per_image"]
+            engine_seconds = engine_workers * summary["computed"]
+            overhead = (wall * args.workers - engine_seconds) / engine_seconds
+            rows.append((size, wall, engine_workers, overhead, rss, rerun, grown_wall,
+                         grown_computed))  # fmt: skip
+            print(f"{size} images done: {wall:.1f} s", flush=True)
+        del os.environ[runtime.SCHEDULER_ENV]
+    alone = engine_alone(archive, args.engine_images)
+    print(f"\nplas run --no-train, demo images 320x240, ensemble, {args.workers} workers x 1 thread, "
+          f"{os.cpu_count()} CPUs; engine alone at one thread: {alone:.3f} s/image")  # fmt: skip
+    print("| images | wall s | wall s/image | target (engine alone / workers) | engine s/image "
+          "in workers | vs alone | overhead % | flow peak RSS MB | rerun wall s | "
+          "grown +10 % wall s (computed) |")
+    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+    for size, wall, on_workers, overhead, rss, rerun, grown_wall, computed in rows:
+        grown_text = "" if grown_wall is None else f"{grown_wall:.1f} ({computed})"
+        print(
+            f"| {size} | {wall:.1f} | {wall / size:.3f} | {alone / args.workers:.3f} | "
+            f"{on_workers:.3f} | {on_workers / alone:.2f}x | {100 * overhead:.1f} | {rss:.0f} | "
+            f"{rerun:.1f} | {grown_text} |"
+        )
+    shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(REPO))
+    main()
