@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from prefect import flow, task
-from prefect.cache_policies import NO_CACHE, CacheKeyFnPolicy
+from prefect.cache_policies import CacheKeyFnPolicy
 from prefect.tasks import exponential_backoff
 from pydantic import Field
 
@@ -82,7 +82,25 @@ def evaluate_segmenter(params: EvaluateParams) -> dict[str, dict[str, Any]]:
     return task_with_storage(params.catalog, params.model, file_sha256(Path(params.model)))
 
 
-@task(name="score-propagation", task_run_name="score-propagation-{survey}", cache_policy=NO_CACHE)
+def _score_key(context: Any, parameters: dict[str, Any]) -> str:
+    """What the score depends on: every propagated mask's key and every ground-truth write, so
+    an unchanged rerun reads no mask (1,000 images: four store reads each)."""
+    from plas.stage_one import survey_jobs
+    from plas.store.masks import MaskStore
+
+    catalog, survey = load_catalog(parameters["catalog_path"]), parameters["survey"]
+    truth = MaskStore(catalog.storage.root).index(kind="ground_truth", survey=survey)
+    writes = sorted(zip(truth["image_id"], truth["written_at"].astype(str), strict=True))
+    jobs = sorted(job.key for job in survey_jobs(catalog, survey))
+    return cache_key("score-propagation", survey, jobs, writes)
+
+
+@task(
+    name="score-propagation",
+    task_run_name="score-propagation-{survey}",
+    cache_policy=CacheKeyFnPolicy(cache_key_fn=_score_key),
+    persist_result=True,
+)
 def score_propagation_task(catalog_path: str, survey: str) -> dict[str, Any] | None:
     """Stage One accuracy: propagated masks against the survey's dense ground truth, pooled;
     None when the survey has no dense masks."""

@@ -38,7 +38,10 @@ def reprocess_archive(params: ReprocessParams) -> dict[str, Any]:
                     catalog=params.catalog, survey=survey_id, batch_size=params.batch_size
                 )
             )
-            stage_one[survey_id] = score_propagation_task(params.catalog, survey_id)
+            score = score_propagation_task.with_options(
+                result_storage=runtime.result_storage(catalog.storage.root)
+            )
+            stage_one[survey_id] = score(params.catalog, survey_id)
     evaluation: dict[str, Any] | None = None
     if params.train:
         from plas_flows.train import train_and_evaluate
