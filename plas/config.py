@@ -122,10 +122,22 @@ class PropagationConfig(Strict):
 
 
 class TrainConfig(Strict):
-    """Stage Two (DeepLabv3+) settings; the paper trains with Adam at 1e-3 for 500 epochs."""
+    """Stage Two (DeepLabv3+) settings; the paper trains with Adam at 1e-3 for 500 epochs from
+    an ImageNet-pretrained encoder."""
 
-    encoder: Literal["resnet18", "resnet34", "resnet50", "resnet101"] = "resnet18"
-    encoder_weights: Path | None = Field(None, description="local encoder weights; None = random")
+    encoder: Literal["efficientnet-lite0", "resnet18", "resnet34", "resnet50", "resnet101"] = Field(
+        "efficientnet-lite0",
+        description="efficientnet-lite0: 4.7 M parameters, made for CPUs, ImageNet weights "
+        "from an installed package; the ResNets take ImageNet weights from a local file",
+    )
+    pretrained: Literal["imagenet", "none"] = Field(
+        "imagenet",
+        description="'imagenet': the encoder starts from ImageNet weights (efficientnet-lite0: "
+        "the installed package; ResNets: encoder_weights); 'none': a seeded random init",
+    )
+    encoder_weights: Path | None = Field(
+        None, description="local encoder weights (a torchvision ResNet file); replaces the package"
+    )
     model_weights: Path | None = Field(None, description="local full-model weights to start from")
     epochs: int = Field(500, ge=1)
     batch_size: int = Field(4, ge=2, description="crops per step; >= 2 for batch norm")
@@ -134,7 +146,25 @@ class TrainConfig(Strict):
     scale: float = Field(
         1.0, gt=0, le=1, description="images (and masks, nearest) are resized by this first"
     )
-    learning_rate: float = Field(1e-3, gt=0)
+    learning_rate: float = Field(1e-3, gt=0, description="Adam, decoder and head (the paper's)")
+    encoder_learning_rate: float | None = Field(
+        None,
+        gt=0,
+        description="Adam, encoder; None: learning_rate / 10 for a pretrained encoder (small "
+        "steps keep what ImageNet taught it), learning_rate for a random one",
+    )
+    warmup_epochs: float = Field(
+        1.0, ge=0, description="learning rates rise linearly from 0 over this many epochs"
+    )
+    schedule: Literal["cosine", "constant"] = Field(
+        "cosine", description="after warm-up: cosine decay to 0 at the last epoch, or constant"
+    )
+    encoder_batchnorm: Literal["auto", "frozen", "train"] = Field(
+        "auto",
+        description="'frozen': the encoder's batch-norm layers keep their ImageNet running "
+        "statistics (a batch of a few crops estimates them badly); 'train': updated every step; "
+        "'auto': frozen for a pretrained encoder, train for a random one",
+    )
     early_stopping_patience: int | None = Field(
         None, ge=1, description="stop after this many epochs without a better validation mIoU"
     )
@@ -146,6 +176,24 @@ class TrainConfig(Strict):
     tile_overlap: int = Field(64, ge=0, description="overlap of neighbouring inference tiles")
     seed: int = 0
     device: str = "auto"
+
+    @model_validator(mode="after")
+    def _weights_named(self) -> TrainConfig:
+        if self.pretrained == "none" and self.encoder_weights is not None:
+            raise ValueError(
+                "pretrained: none starts from random weights, but encoder_weights is set; "
+                "drop one of the two"
+            )
+        if (
+            self.pretrained == "imagenet"
+            and self.encoder_weights is None
+            and self.encoder != "efficientnet-lite0"
+        ):
+            raise ValueError(
+                f"encoder {self.encoder} has no installed ImageNet weights: set encoder_weights "
+                "to a local torchvision file, use encoder: efficientnet-lite0, or pretrained: none"
+            )
+        return self
 
     @model_validator(mode="after")
     def _sizes_fit_the_network(self) -> TrainConfig:

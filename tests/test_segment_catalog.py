@@ -14,6 +14,7 @@ from plas.cli import main
 from plas.ingest import ingest_catalog
 from plas.segment.card import read_card
 from plas.segment.catalog_data import evaluation_sets, image_table, training_data
+from plas.segment.model import read_checkpoint
 from plas.store.masks import MaskStore
 from plas.store.parquet import read_images, read_points
 
@@ -121,7 +122,11 @@ def test_cli_train_resume_predict_evaluate(catalog_path: Path, capsys) -> None:
         mask, confidence = store.read("demo", row.image_id, kind="predicted")
         assert mask.shape == (row.height, row.width) and mask.max() < len(card["classes"])
         assert confidence.max() <= 100
-    assert store.attrs("demo", images["image_id"][0], kind="predicted")["method"] == "deeplabv3plus"
+    attrs = store.attrs("demo", images["image_id"][0], kind="predicted")
+    assert attrs["method"] == "deeplabv3plus"
+    # The predictions were normalised as the checkpoint records: [-1, 1] for efficientnet-lite0.
+    assert attrs["parameters"]["normalisation"] == read_checkpoint(best)["normalisation"]
+    assert attrs["parameters"]["normalisation"] == {"mean": [0.5] * 3, "std": [0.5] * 3}
     assert "demo: 6 predicted, 0 already there" in capsys.readouterr().out
     assert (
         main(

@@ -23,8 +23,9 @@ from plas.segment.data import (
     rescale_mask,
     split_by_group,
 )
+from plas.segment.encoders import IMAGENET
 from plas.segment.evaluate import evaluation_from_confusion, write_evaluation
-from plas.segment.model import build_model
+from plas.segment.model import build_model, normalisation
 from plas.segment.predict import InferenceSettings, predict_image, predict_logits, tile_origins
 
 
@@ -70,8 +71,8 @@ def test_flips_move_image_and_mask_together_and_photometry_stays_in_range() -> N
 def test_crops_depend_on_seed_epoch_and_index_only() -> None:
     image, mask = coordinate_image(100, 120)
     sample = Sample("a", InMemory(image), InMemory(mask), group="a")
-    dataset = CropDataset([sample], crop_size=32, crops_per_image=3, seed=5)
-    again = CropDataset([sample], crop_size=32, crops_per_image=3, seed=5)
+    dataset = CropDataset([sample], crop_size=32, normalisation=IMAGENET, crops_per_image=3, seed=5)
+    again = CropDataset([sample], crop_size=32, normalisation=IMAGENET, crops_per_image=3, seed=5)
     assert torch.equal(dataset[4][0], again[4][0])  # epoch 1, crop 1
     assert not torch.equal(dataset[1][0], dataset[4][0])  # same crop index, other epoch
     sampler = EpochSampler(3, seed=5)
@@ -120,12 +121,14 @@ def test_tiled_prediction_matches_the_whole_image_where_one_tile_covers_it() -> 
     config = TrainConfig(crop_size=64, tile_size=128, tile_overlap=32)
     model = build_model(config, num_classes=4).eval()
     image, _ = coordinate_image(70, 90)  # not a multiple of 32: padded, then cropped back
-    one_tile = predict_logits(model, image, InferenceSettings(tile_size=128, tile_overlap=32))
+    norm = normalisation(config)
+    one_tile = predict_logits(model, image, InferenceSettings(norm, tile_size=128, tile_overlap=32))
     assert one_tile.shape == (4, 70, 90)
-    tiled = predict_logits(model, image, InferenceSettings(tile_size=64, tile_overlap=16))
+    tiled = predict_logits(model, image, InferenceSettings(norm, tile_size=64, tile_overlap=16))
     assert tiled.shape == (4, 70, 90) and torch.isfinite(tiled).all()
     big, _ = coordinate_image(300, 200)
-    half = predict_image(model, big, InferenceSettings(scale=0.5, tile_size=64, tile_overlap=16))
+    settings = InferenceSettings(norm, scale=0.5, tile_size=64, tile_overlap=16)
+    half = predict_image(model, big, settings)
     assert half.mask.shape == (300, 200) and half.mask.max() < 4
     assert half.confidence.min() >= 25 and half.confidence.max() <= 100  # >= 1/C of 100 %
 
@@ -157,16 +160,19 @@ def test_local_weights_are_loaded_and_nothing_is_downloaded(tmp_path: Path) -> N
     encoder_state = {**donor.encoder.state_dict(), "fc.weight": torch.zeros(1000, 512)}
     torch.save(encoder_state, tmp_path / "encoder.pt")
     torch.save(donor.state_dict(), tmp_path / "full.pt")
-    with_encoder = build_model(TrainConfig(encoder_weights=tmp_path / "encoder.pt", seed=9), 3)
+    with_encoder = build_model(
+        TrainConfig(encoder="resnet18", encoder_weights=tmp_path / "encoder.pt", seed=9), 3
+    )
     key = "conv1.weight"
     assert torch.equal(with_encoder.encoder.state_dict()[key], donor.encoder.state_dict()[key])
     assert not torch.equal(
         with_encoder.segmentation_head[0].weight, donor.segmentation_head[0].weight
     )
-    full = build_model(TrainConfig(model_weights=tmp_path / "full.pt", seed=9), 3)
+    random_resnet = dict(encoder="resnet18", pretrained="none")
+    full = build_model(TrainConfig(model_weights=tmp_path / "full.pt", seed=9, **random_resnet), 3)
     assert torch.equal(full.segmentation_head[0].weight, donor.segmentation_head[0].weight)
     with pytest.raises(ValueError, match="full.pt: weights do not fit"):
-        build_model(TrainConfig(model_weights=tmp_path / "full.pt"), 5)
+        build_model(TrainConfig(model_weights=tmp_path / "full.pt", **random_resnet), 5)
     # Same seed, same initial weights.
     a, b = build_model(TrainConfig(seed=1), 3), build_model(TrainConfig(seed=1), 3)
     assert torch.equal(a.decoder.aspp[0].convs[0][0].weight, b.decoder.aspp[0].convs[0][0].weight)
@@ -207,6 +213,7 @@ def test_loader_workers_give_the_same_crops_as_the_main_process() -> None:
     dataset = CropDataset(
         [Sample("a", InMemory(image), InMemory(mask), "a")] * 3,
         crop_size=32,
+        normalisation=IMAGENET,
         crops_per_image=2,
         seed=1,
     )

@@ -24,13 +24,9 @@ from plas.images import IMAGE_SUFFIXES
 from plas.labels import IGNORE
 from plas.quarantine import Rejection
 from plas.segment.augment import augment, random_crop
+from plas.segment.encoders import Normalisation
 
 ArraySource = str | Path | Callable[[], np.ndarray]
-
-# Channel statistics used to standardise inputs (ImageNet's, the convention of smp encoders, so
-# local ImageNet encoder weights see the inputs they were trained on).
-CHANNEL_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
-CHANNEL_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
 
 @dataclass(frozen=True)
@@ -127,14 +123,6 @@ def rescale_mask(mask: np.ndarray, scale: float) -> np.ndarray:
     return np.asarray(Image.fromarray(mask).resize((width, height), Image.Resampling.NEAREST))
 
 
-def standardise(image: np.ndarray) -> torch.Tensor:
-    """float [H, W, 3] in [0, 1] (or uint8) -> float32 [3, H, W] standardised per channel."""
-    if image.dtype == np.uint8:
-        image = image.astype(np.float32) / 255.0
-    tensor = (image - CHANNEL_MEAN) / CHANNEL_STD
-    return torch.from_numpy(np.ascontiguousarray(tensor.transpose(2, 0, 1), dtype=np.float32))
-
-
 def folder_samples(
     images_dir: str | Path,
     masks_dir: str | Path,
@@ -200,7 +188,7 @@ class CropDataset(Dataset):
     Index ``epoch * len(self) + i`` (see :class:`EpochSampler`) draws crop ``i`` of that epoch
     from a generator seeded by (seed, epoch, i): what a crop looks like depends neither on the
     number of workers nor on whether the run was resumed. Decoded, rescaled pairs are cached per
-    worker process (workers are persistent).
+    worker process (workers are persistent). Crops are normalised as the encoder expects.
     """
 
     def __init__(
@@ -208,6 +196,7 @@ class CropDataset(Dataset):
         samples: Sequence[Sample],
         *,
         crop_size: int,
+        normalisation: Normalisation,
         scale: float = 1.0,
         crops_per_image: int = 1,
         seed: int = 0,
@@ -217,6 +206,7 @@ class CropDataset(Dataset):
             raise ValueError("no training samples")
         self.samples = list(samples)
         self.crop_size = crop_size
+        self.normalisation = normalisation
         self.scale = scale
         self.crops_per_image = crops_per_image
         self.seed = seed
@@ -242,7 +232,7 @@ class CropDataset(Dataset):
         image, mask = self.pair(item % len(self.samples))
         image, mask = random_crop(image, mask, self.crop_size, rng)
         image, mask = augment(image, mask, rng)
-        return standardise(image), torch.from_numpy(mask.astype(np.int64))  # [3,S,S], [S,S]
+        return self.normalisation(image), torch.from_numpy(mask.astype(np.int64))  # [3,S,S], [S,S]
 
 
 class EpochSampler(Sampler[int]):

@@ -1,7 +1,8 @@
 """DeepLabv3+ (segmentation-models-pytorch) built offline, and its checkpoint files.
 
 smp is always called with ``encoder_weights=None`` so nothing is downloaded; ImageNet or earlier
-weights come only from local files read with ``torch.load(weights_only=True)``.
+weights come only from an installed package (:mod:`plas.segment.pretrained`) or local files, all
+read with ``torch.load(weights_only=True)``.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import segmentation_models_pytorch as smp
 import torch
 
 from plas.config import TrainConfig
+from plas.segment.encoders import IMAGENET, Normalisation, encoder_spec
 
 # Inputs are padded to a multiple of this (the encoder's deepest stride), then cropped back.
 INPUT_MULTIPLE = 32
@@ -23,21 +25,53 @@ INPUT_MULTIPLE = 32
 def build_model(
     config: TrainConfig, num_classes: int, *, load_weights: bool = True
 ) -> torch.nn.Module:
-    """DeepLabv3+ with a seeded random init, then (``load_weights``) the optional local
-    encoder / full-model weights of ``config``."""
+    """DeepLabv3+ with a seeded random init, then (``load_weights``) the encoder's starting
+    weights (``config.pretrained``) and the optional local full-model weights."""
     if num_classes < 1 or num_classes > 255:
         raise ValueError(f"num_classes must be in 1..255 (255 = ignore), got {num_classes}")
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         model = smp.DeepLabV3Plus(
-            encoder_name=config.encoder, encoder_weights=None, classes=num_classes
+            encoder_name=encoder_spec(config.encoder).smp_name,
+            encoder_weights=None,
+            classes=num_classes,
         )
-    if load_weights and config.encoder_weights is not None:
+    if load_weights:
+        load_starting_weights(model, config)
+    return model
+
+
+def load_starting_weights(model: torch.nn.Module, config: TrainConfig) -> None:
+    """The weights a fresh run starts from: a local encoder file, else (``pretrained:
+    imagenet``) the installed package's; then a full-model file over everything."""
+    if config.encoder_weights is not None:
         load_encoder_weights(model, config.encoder_weights)
-    if load_weights and config.model_weights is not None:
+    elif config.pretrained == "imagenet":
+        from plas.segment.pretrained import load_imagenet
+
+        load_imagenet(model.encoder)  # TrainConfig admits only efficientnet-lite0 here
+    if config.model_weights is not None:
         state = model_state_from_file(config.model_weights)
         _load_strict(model, state, config.model_weights)
-    return model
+
+
+def pretrained_source(config: TrainConfig) -> dict[str, Any] | None:
+    """Where the encoder's starting weights came from, for the checkpoint and model card."""
+    if config.encoder_weights is not None:
+        from plas.segment.card import file_sha256
+
+        path = Path(config.encoder_weights)
+        return {"file": str(path), "sha256": file_sha256(path)}
+    if config.pretrained == "imagenet":
+        from plas.segment.pretrained import source
+
+        return source()
+    return None
+
+
+def normalisation(config: TrainConfig) -> Normalisation:
+    """The input normalisation of ``config``'s encoder (what its ImageNet weights expect)."""
+    return encoder_spec(config.encoder).normalisation
 
 
 def load_encoder_weights(model: torch.nn.Module, path: str | Path) -> None:
@@ -95,6 +129,13 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(checkpoint, dict) or "model" not in checkpoint or "config" not in checkpoint:
         raise ValueError(f"{path}: not a plas segmenter checkpoint (no 'model' and 'config')")
+    if checkpoint.get("format", 1) == 1:
+        # Format 1 predates pretrained: its models saw ImageNet statistics and started from
+        # encoder_weights when given, else from random weights.
+        config = checkpoint["config"]
+        pretrained = "none" if config.get("encoder_weights") is None else "imagenet"
+        checkpoint["config"] = {"pretrained": pretrained, **config}
+        checkpoint["normalisation"] = IMAGENET.as_dict()
     return checkpoint
 
 

@@ -15,14 +15,17 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from plas.segment.data import rescale_image, standardise
+from plas.segment.data import rescale_image
+from plas.segment.encoders import Normalisation
 from plas.segment.model import INPUT_MULTIPLE, autocast
 
 
 @dataclass(frozen=True)
 class InferenceSettings:
-    """How to run a trained model: the scale it was trained at, tiling, device, precision."""
+    """How to run a trained model: the input normalisation and scale it was trained with,
+    tiling, device, precision."""
 
+    normalisation: Normalisation
     scale: float = 1.0
     tile_size: int = 512
     tile_overlap: int = 64
@@ -34,6 +37,7 @@ class InferenceSettings:
     def from_checkpoint(cls, meta: dict, device: str, batch_size: int = 4) -> InferenceSettings:
         config = meta["config"]
         return cls(
+            normalisation=Normalisation.from_dict(meta["normalisation"]),
             scale=float(config["scale"]),
             tile_size=int(config["tile_size"]),
             tile_overlap=int(config["tile_overlap"]),
@@ -84,7 +88,7 @@ def predict_logits(
     """Averaged logits float32 [C, H, W] at the full size of ``image`` (uint8 [H, W, 3])."""
     device = torch.device(settings.device)
     height, width = image.shape[:2]
-    small = standardise(rescale_image(image, settings.scale))  # [3, h, w]
+    small = settings.normalisation(rescale_image(image, settings.scale))  # [3, h, w]
     h, w = small.shape[1:]
     tile_h = min(settings.tile_size, _round_up(h, INPUT_MULTIPLE))
     tile_w = min(settings.tile_size, _round_up(w, INPUT_MULTIPLE))
@@ -184,6 +188,7 @@ def predict_survey(
             "model": Path(model_path).name,
             "model_sha256": file_sha256(Path(model_path)),
             "encoder": meta["config"]["encoder"],
+            "normalisation": meta["normalisation"],
             "trained_epochs": meta["epoch"],
             "scale": settings.scale,
             "tile_size": settings.tile_size,

@@ -4,13 +4,20 @@ Every epoch ends with an atomic ``last.pt`` (model, optimiser, loss scaler, epoc
 best score, history) and, when validation mIoU improved, ``best.pt``; each gets a model card.
 A new call with the same ``out_dir`` continues from ``last.pt``: the epoch counter goes on, and
 because every crop is drawn from a generator seeded by (seed, epoch, index) the resumed run
-sees the data it would have seen without the interruption.
+sees the data it would have seen without the interruption. Learning rates are a function of the
+step alone (:func:`learning_rate_factor`), so a resumed run follows the same schedule.
+
+For a pretrained encoder (see :class:`~plas.config.TrainConfig`): the encoder learns at a tenth
+of the decoder's rate, both rates warm up over the first epoch and then decay along a cosine,
+and the encoder's batch-norm layers keep their ImageNet statistics, because a batch of 4 crops
+estimates them badly.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -30,6 +37,8 @@ from plas.segment.model import (
     atomic_save,
     autocast,
     build_model,
+    normalisation,
+    pretrained_source,
     read_checkpoint,
     resolve_device,
     uses_grad_scaler,
@@ -41,7 +50,7 @@ log = logging.getLogger(__name__)
 
 LAST = "last.pt"
 BEST = "best.pt"
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2  # 2: records normalisation and the pretrained source
 
 
 @dataclass(frozen=True)
@@ -112,6 +121,7 @@ class _Progress:
     epochs_without_improvement: int = 0
     stopped_early: bool = False
     history: list[EpochRecord] = field(default_factory=list)
+    pretrained: dict[str, Any] | None = None  # where the encoder's starting weights came from
 
 
 def train_segmenter(
@@ -131,14 +141,19 @@ def train_segmenter(
     device = resolve_device(config.device)
     resuming = resume and (out_dir / LAST).is_file()
     # Starting weights are only read for a fresh run; a resumed one takes the checkpoint's.
-    model = build_model(config, data.num_classes, load_weights=not resuming).to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    model = build_model(config, data.num_classes, load_weights=not resuming)
+    # Channels-last activations: about a fifth faster per step on a CPU (oneDNN), no change in
+    # what is computed.
+    model = model.to(device, memory_format=torch.channels_last)
+    optimizer = torch.optim.Adam(parameter_groups(model, config))
     scaler = torch.amp.GradScaler(device.type, enabled=uses_grad_scaler(device, config.precision))
     progress = _Progress()
     torch.manual_seed(config.seed)
     if resuming:
         progress = _restore(out_dir / LAST, config, data, model, optimizer, scaler)
         log.info("resuming %s after epoch %d", out_dir / LAST, progress.epoch)
+    else:
+        progress.pretrained = pretrained_source(config)
     resumed_from = progress.epoch
     if progress.stopped_early or progress.epoch >= config.epochs:
         return _result(out_dir, progress, resumed_from)
@@ -146,6 +161,7 @@ def train_segmenter(
     dataset = CropDataset(
         data.train,
         crop_size=config.crop_size,
+        normalisation=normalisation(config),
         scale=config.scale,
         crops_per_image=config.crops_per_image,
         seed=config.seed,
@@ -165,6 +181,7 @@ def train_segmenter(
     )
     validation = [in_memory(s) for s in data.validation]  # decoded once, scored every epoch
     settings = InferenceSettings(
+        normalisation=normalisation(config),
         scale=config.scale,
         tile_size=config.tile_size,
         tile_overlap=config.tile_overlap,
@@ -175,7 +192,8 @@ def train_segmenter(
     for epoch in range(progress.epoch + 1, config.epochs + 1):
         started = time.perf_counter()
         sampler.set_epoch(epoch)
-        loss = _train_one_epoch(model, loader, optimizer, scaler, device, config.precision)
+        schedule = _Schedule(config, len(loader), epoch)
+        loss = _train_one_epoch(model, loader, optimizer, scaler, device, config, schedule)
         scores = None
         if validation:
             scores = evaluate_model(model, validation, data.class_names, settings).scores
@@ -201,17 +219,77 @@ def train_segmenter(
     return _result(out_dir, progress, resumed_from)
 
 
-def _train_one_epoch(model, loader, optimizer, scaler, device, precision) -> float:
-    """Mean cross-entropy per labelled pixel (ignore = 255) over one epoch."""
+def parameter_groups(model: torch.nn.Module, config: TrainConfig) -> list[dict[str, Any]]:
+    """Adam groups: the encoder at ``encoder_learning_rate``, the decoder and head at
+    ``learning_rate``; each group's ``base_lr`` is what the schedule scales."""
+    encoder_rate = config.encoder_learning_rate
+    if encoder_rate is None:
+        encoder_rate = config.learning_rate / (10 if config.pretrained == "imagenet" else 1)
+    encoder = list(model.encoder.parameters())
+    encoder_ids = {id(p) for p in encoder}
+    rest = [p for p in model.parameters() if id(p) not in encoder_ids]
+    return [
+        {"params": encoder, "lr": encoder_rate, "base_lr": encoder_rate, "name": "encoder"},
+        {"params": rest, "lr": config.learning_rate, "base_lr": config.learning_rate},
+    ]
+
+
+def learning_rate_factor(step: int, total_steps: int, warmup_steps: int, schedule: str) -> float:
+    """Multiplier of the base rates at ``step`` (0-based) of ``total_steps``: a linear rise over
+    ``warmup_steps``, then constant or a cosine decay that reaches 0 after the last step."""
+    if step < warmup_steps:
+        return (step + 1) / warmup_steps
+    if schedule == "constant":
+        return 1.0
+    decay_steps = max(total_steps - warmup_steps, 1)
+    progress = min((step - warmup_steps) / decay_steps, 1.0)
+    return 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+@dataclass(frozen=True)
+class _Schedule:
+    """The learning-rate factors of one epoch's steps."""
+
+    config: TrainConfig
+    steps_per_epoch: int
+    epoch: int  # 1-based
+
+    def factor(self, index: int) -> float:
+        step = (self.epoch - 1) * self.steps_per_epoch + index
+        total = self.config.epochs * self.steps_per_epoch
+        warmup = round(self.config.warmup_epochs * self.steps_per_epoch)
+        return learning_rate_factor(step, total, warmup, self.config.schedule)
+
+
+def freezes_encoder_batchnorm(config: TrainConfig) -> bool:
+    if config.encoder_batchnorm == "auto":
+        return config.pretrained == "imagenet"
+    return config.encoder_batchnorm == "frozen"
+
+
+def _train_mode(model: torch.nn.Module, config: TrainConfig) -> None:
+    """Training mode, with the encoder's batch-norm layers in eval mode when they are frozen
+    (their running statistics stay; their scale and shift still learn)."""
     model.train()
+    if freezes_encoder_batchnorm(config):
+        for module in model.encoder.modules():
+            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                module.eval()
+
+
+def _train_one_epoch(model, loader, optimizer, scaler, device, config, schedule) -> float:
+    """Mean cross-entropy per labelled pixel (ignore = 255) over one epoch."""
+    _train_mode(model, config)
     loss_sum, labelled_sum = 0.0, 0
-    for images, masks in loader:  # [B, 3, S, S], [B, S, S]
-        images = images.to(device, non_blocking=True)
+    for index, (images, masks) in enumerate(loader):  # [B, 3, S, S], [B, S, S]
+        images = images.to(device, non_blocking=True, memory_format=torch.channels_last)
         masks = masks.to(device, non_blocking=True)
         labelled = int((masks != IGNORE).sum())
         if labelled == 0:
             continue
-        with autocast(device, precision):
+        for group in optimizer.param_groups:
+            group["lr"] = group["base_lr"] * schedule.factor(index)
+        with autocast(device, config.precision):
             logits = model(images)  # [B, C, S, S]
         loss = F.cross_entropy(logits.float(), masks, ignore_index=IGNORE, reduction="sum")
         optimizer.zero_grad(set_to_none=True)
@@ -250,6 +328,8 @@ def _save(out_dir, model, optimizer, scaler, progress, config, data, improved) -
         "format": CHECKPOINT_FORMAT,
         "code_version": code_version(),
         "config": config.model_dump(mode="json"),
+        "normalisation": normalisation(config).as_dict(),
+        "pretrained": progress.pretrained,
         "num_classes": data.num_classes,
         "class_names": list(data.class_names),
         "data": json.loads(json.dumps(data.card_data())),
@@ -288,7 +368,13 @@ def _write_card(checkpoint: Path, meta: dict, data: SegmentationData, record: Ep
         "seconds_per_epoch": record.seconds,
         "history": meta["history"],
     }
-    parameters = {**meta["config"], "num_classes": meta["num_classes"], "optimizer": "Adam"}
+    parameters = {
+        **meta["config"],
+        "num_classes": meta["num_classes"],
+        "optimizer": "Adam",
+        "normalisation": meta["normalisation"],
+        "pretrained_source": meta["pretrained"],
+    }
     card = build_card(
         checkpoint,
         data=meta["data"],
@@ -345,6 +431,7 @@ def _restore(path, config, data, model, optimizer, scaler) -> _Progress:
         epochs_without_improvement=int(checkpoint["epochs_without_improvement"]),
         stopped_early=bool(checkpoint["stopped_early"]),
         history=[EpochRecord(**r) for r in checkpoint["history"]],
+        pretrained=checkpoint.get("pretrained"),
     )
 
 
