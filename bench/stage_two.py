@@ -1,20 +1,26 @@
-"""Stage Two benchmark: DeepLabv3+ trained from propagated masks vs from dense masks (EilatMixx).
+"""Stage Two benchmark: DeepLabv3+ trained on dense, PLAS and nearest-point masks (EilatMixx).
 
-Both runs get the same budget (epochs, crops, resolution, seed) and are scored on the dense masks
-of the validation photos (split by source photo: the first 10 characters of a tile's name). The
-propagated labels come from 300 points per training image, sampled from its dense mask and
-propagated by ``plas.propagate`` with the paper's ensemble; they are cached, so a second run
-trains only. The paper's ratio (UCSD Mosaics): 58.81 / 62.86 mIoU = 94 %.
+Rows, each trained under the same budget (epochs, crops, resolution) and scored on the dense
+masks of the validation photos (split by source photo: the first 10 characters of a tile name):
 
-Default budget, the same for both runs: resnet18 from a seeded random init, images at 1/4
-scale (345x230), 2 random 192-pixel crops per tile per epoch (17 steps of batch 4), 25 epochs.
-On 2 idle cores an epoch takes about 12 s (about 10 minutes for both runs); propagating the 35
-training tiles (longest side 690 for the engine) is done once and cached under ``--out``
-(16 s/tile measured on the shared 2-core machine). The last epoch's model is scored, so
-nothing is selected on the reported photos. For more: ``--epochs 200 --scale 0.5 --crop 320``,
-or ``--device cuda`` (fp16 AMP; the paper's 500 epochs at full resolution become practical).
+    a   dense masks                       ImageNet-pretrained encoder
+    b   PLAS masks from 300 points        ImageNet-pretrained encoder
+    c   PLAS masks from 100 points        ImageNet-pretrained encoder
+    d   PLAS masks from 25 points         ImageNet-pretrained encoder
+    e   nearest-point masks, 300 points   ImageNet-pretrained encoder
+    a0  dense masks                       random init
+    b0  PLAS masks from 300 points        random init
 
-    .venv/bin/python bench/stage_two.py [--epochs N] [--scale S] [--device cuda] ...
+Points are sampled from each training tile's dense mask (seed ``--points-seed``) and propagated
+by ``plas.propagate`` with the paper's ensemble; the masks are cached under ``--out`` keyed by
+the Stage One code and settings only, so a rerun after a Stage Two change trains only. Every row
+is trained with each of ``--seeds`` (a training seed: init of the decoder, crops, order) in a
+child process of its own, which reports its peak resident memory; the table gives the mean over
+seeds and, in brackets, the lowest and highest. The last epoch's model is scored, so nothing is
+selected on the reported photos. The paper's ratio (UCSD Mosaics): 58.81 / 62.86 mIoU = 94 %;
+its Eilat result for PLAS masks (23 training photos, 500 epochs, a GPU): mIoU 58.33.
+
+    .venv/bin/python bench/stage_two.py [--epochs N] [--rows a,b,a0] [--seeds 0,1] ...
 """
 
 from __future__ import annotations
@@ -26,36 +32,71 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import logging  # noqa: E402
+import resource  # noqa: E402
+import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from plas.cache_keys import cache_key  # noqa: E402
+from plas.cache_keys import stable_hash  # noqa: E402
 from plas.config import EngineConfig, PropagationConfig, TrainConfig  # noqa: E402
 from plas.labels.labelset import read_labelset  # noqa: E402
 from plas.labels.masks import read_index_mask, sample_points  # noqa: E402
 from plas.metrics import confusion_matrix, scores  # noqa: E402
-from plas.segment.data import InMemory, Sample, folder_samples, load_image, split_by_group  # noqa: E402
+from plas.segment.data import Sample, folder_samples, load_image, split_by_group  # noqa: E402
 from plas.segment.evaluate import evaluate_segmenter  # noqa: E402
 from plas.segment.train import SegmentationData, train_segmenter  # noqa: E402
+from plas.version import source_digest  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
+# Stage One's result depends on these packages (and on the settings in the key), not on
+# Stage Two's code: a Stage Two edit must not recompute the masks.
+STAGE_ONE_SOURCES = ("engine", "labels", "baselines")
+
+
+@dataclass(frozen=True)
+class Row:
+    labels: str  # "dense", "plas-<points>" or "nearest-<points>"
+    pretrained: str  # TrainConfig.pretrained
+
+    def describe(self) -> str:
+        if self.labels == "dense":
+            what = "dense masks"
+        else:
+            method, points = self.labels.split("-")
+            what = f"{'PLAS' if method == 'plas' else 'nearest-point'} masks, {points} points"
+        return f"{what}, {'ImageNet' if self.pretrained == 'imagenet' else 'random init'}"
+
+
+ROWS = {
+    "a": Row("dense", "imagenet"),
+    "b": Row("plas-300", "imagenet"),
+    "c": Row("plas-100", "imagenet"),
+    "d": Row("plas-25", "imagenet"),
+    "e": Row("nearest-300", "imagenet"),
+    "a0": Row("dense", "none"),
+    "b0": Row("plas-300", "none"),
+}
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data" / "eilatmixx")
     parser.add_argument("--out", type=Path, default=REPO / "var" / "bench" / "stage_two")
-    parser.add_argument("--epochs", type=int, default=25)
+    parser.add_argument("--rows", default=",".join(ROWS), help="comma-separated rows (see above)")
+    parser.add_argument("--seeds", default="0,1", help="training seeds, comma-separated")
+    parser.add_argument("--epochs", type=int, default=12)
     parser.add_argument("--scale", type=float, default=0.25, help="image resize before cropping")
     parser.add_argument("--crop", type=int, default=192, help="training crop side (x32)")
     parser.add_argument("--crops-per-image", type=int, default=2)
     parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--encoder", default="resnet18")
-    parser.add_argument("--points", type=int, default=300, help="points per training image")
+    parser.add_argument("--encoder", default="efficientnet-lite0")
+    parser.add_argument("--points-seed", type=int, default=0, help="seed of the sampled points")
     parser.add_argument(
         "--propagation-max-side",
         type=int,
@@ -68,52 +109,140 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=0.25,
         help="share of source photos held out (0.25 = 3 of 12)",
     )
-    parser.add_argument("--labels", choices=("both", "propagated", "dense"), default="both")
+    parser.add_argument("--split-seed", type=int, default=0)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--workers", type=int, default=0, help="DataLoader workers")
-    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument(
+        "--train-settings",
+        type=json.loads,
+        default={},
+        help='other TrainConfig fields for every row, as JSON (e.g. \'{"schedule": "constant"}\')',
+    )
+    parser.add_argument("--resume", action="store_true", help="continue runs left unfinished")
+    parser.add_argument("--child", nargs=2, metavar=("ROW", "SEED"), help=argparse.SUPPRESS)
     return parser.parse_args(argv)
 
 
-def propagated_samples(
-    train: list[Sample], args: argparse.Namespace
-) -> tuple[list[Sample], float, dict[str, float]]:
-    """Training samples whose masks are propagated from sampled points (cached as PNGs), the
-    seconds per image it took (0 when all were cached), and the labels' own accuracy."""
+def splits(args: argparse.Namespace) -> tuple[list[Sample], list[Sample], tuple[str, ...]]:
+    samples, rejections = folder_samples(args.data / "images", args.data / "labels")
+    for rejection in rejections:
+        print(f"skipped: {rejection}")
+    names = read_labelset(args.data / "legend.txt", "index_names").names
+    train, validation = split_by_group(
+        samples, validation_fraction=args.validation_fraction, seed=args.split_seed
+    )
+    return train, validation, tuple(names)
+
+
+def mask_dir(args: argparse.Namespace, labels: str) -> Path:
+    method, points = labels.split("-")
+    engine = EngineConfig(max_side=args.propagation_max_side or None, seed=args.points_seed)
+    plas_dir = Path(__import__("plas").__file__).parent
+    key = stable_hash(
+        source_digest({name: plas_dir / name for name in STAGE_ONE_SOURCES}),
+        PropagationConfig(engine=engine) if method == "plas" else method,
+        int(points),
+        args.points_seed,
+    )
+    return args.out / "masks" / f"{labels}-{key[:16]}"
+
+
+def make_masks(train: list[Sample], args: argparse.Namespace, labels: str) -> Path:
+    """Propagate (or draw the Voronoi cells of) each training tile's sampled points, once."""
     import plas
+    from plas.baselines.nearest import nearest_point
     from plas.engine.features import build_encoder
     from plas.images import write_png
 
-    engine = EngineConfig(max_side=args.propagation_max_side or None, seed=args.seed)
+    method, points = labels.split("-")
+    folder = mask_dir(args, labels)
+    missing = [s for s in train if not (folder / s.name).is_file()]
+    engine = EngineConfig(max_side=args.propagation_max_side or None, seed=args.points_seed)
     config = PropagationConfig(engine=engine)
-    cache = args.out / cache_key("propagated", config, args.points)[:30]
-    missing = [s for s in train if not (cache / s.name).is_file()]
-    encoder = build_encoder(engine, args.device) if missing else None
-    seconds = 0.0
+    encoder = build_encoder(engine, args.device) if missing and method == "plas" else None
+    started = time.perf_counter()
     for start in range(0, len(missing), 4):
         batch = missing[start : start + 4]
         images = [load_image(s.image) for s in batch]
-        points = [sample_points(read_index_mask(s.mask), args.points, args.seed) for s in batch]
-        started = time.perf_counter()
-        results = plas.propagate(images, points, config, device=args.device, encoder=encoder)
-        seconds += time.perf_counter() - started
-        for sample, result in zip(batch, results, strict=True):
-            write_png(cache / sample.name, result.mask)
-        print(
-            f"  propagated {start + len(batch)}/{len(missing)} tiles "
-            f"({seconds / (start + len(batch)):.1f} s/tile)",
-            flush=True,
-        )
-    matrix = None
-    samples = []
-    for sample in train:
-        mask = read_index_mask(cache / sample.name)
-        part = confusion_matrix(mask, read_index_mask(sample.mask), 10)
-        matrix = part if matrix is None else matrix + part
-        samples.append(Sample(sample.name, sample.image, InMemory(mask), sample.group))
-    quality = scores(matrix).as_percent()
-    return samples, seconds / max(len(missing), 1), quality
+        sampled = [
+            sample_points(read_index_mask(s.mask), int(points), args.points_seed) for s in batch
+        ]
+        if method == "plas":
+            results = plas.propagate(images, sampled, config, device=args.device, encoder=encoder)
+        else:
+            results = [nearest_point(i, p) for i, p in zip(images, sampled)]
+        for sample, result in zip(batch, results):
+            write_png(folder / sample.name, result.mask)
+        done = start + len(batch)
+        seconds = (time.perf_counter() - started) / done
+        print(f"  {labels}: {done}/{len(missing)} tiles ({seconds:.1f} s/tile)", flush=True)
+    return folder
+
+
+def label_quality(train: list[Sample], folder: Path, num_classes: int) -> dict[str, float]:
+    """PA / mPA / mIoU of the training masks against the dense ground truth."""
+    matrix = sum(
+        confusion_matrix(read_index_mask(folder / s.name), read_index_mask(s.mask), num_classes)
+        for s in train
+    )
+    return scores(matrix).as_percent()
+
+
+def train_config(args: argparse.Namespace, row: Row, seed: int) -> TrainConfig:
+    return TrainConfig(
+        encoder=args.encoder,
+        pretrained=row.pretrained,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        crop_size=args.crop,
+        crops_per_image=args.crops_per_image,
+        scale=args.scale,
+        num_workers=args.workers,
+        device=args.device,
+        seed=seed,
+        tile_size=512,
+        tile_overlap=64,
+        **args.train_settings,
+    )
+
+
+def run_child(args: argparse.Namespace, name: str, seed: int) -> dict:
+    """One training and its score, in this (child) process; writes and returns result.json."""
+    row = ROWS[name]
+    train, validation, class_names = splits(args)
+    if row.labels != "dense":
+        folder = mask_dir(args, row.labels)
+        train = [Sample(s.name, s.image, str(folder / s.name), s.group) for s in train]
+    run_dir = args.out / "runs" / f"{name}-seed{seed}"
+    data = SegmentationData(
+        train, validation, class_names, {"dataset": "EilatMixx", "labels": row.labels}
+    )
+    result = train_segmenter(data, train_config(args, row, seed), run_dir, resume=args.resume)
+    evaluation = evaluate_segmenter(
+        result.last_checkpoint, validation, out_dir=run_dir / "evaluation", device=args.device
+    )
+    summary = {
+        "row": name,
+        "seed": seed,
+        **evaluation.scores.as_percent(),
+        "seconds_per_epoch": float(np.mean([r.seconds for r in result.history])),
+        "curve": [100 * r.miou for r in result.history],
+        "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+    if args.device.startswith("cuda"):
+        import torch
+
+        summary["peak_gpu_mib"] = torch.cuda.max_memory_allocated() / 2**20
+    (run_dir / "result.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def spread(values: list[float], digits: int = 2) -> str:
+    mean = f"{np.mean(values):.{digits}f}"
+    if len(values) < 2:
+        return mean
+    return f"{mean} ({min(values):.{digits}f}-{max(values):.{digits}f})"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -123,80 +252,65 @@ def main(argv: list[str] | None = None) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    samples, rejections = folder_samples(args.data / "images", args.data / "labels")
-    for rejection in rejections:
-        print(f"skipped: {rejection}")
-    class_names = read_labelset(args.data / "legend.txt", "index_names").names
-    train, validation = split_by_group(
-        samples, validation_fraction=args.validation_fraction, seed=args.seed
-    )
+    if args.child:
+        run_child(args, args.child[0], int(args.child[1]))
+        return 0
+    names = args.rows.split(",")
+    unknown = sorted(set(names) - set(ROWS))
+    if unknown:
+        raise SystemExit(f"unknown rows {unknown}; choose from {list(ROWS)}")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    train, validation, class_names = splits(args)
     print(
         f"{len(train)} training tiles, {len(validation)} validation tiles; validation photos: "
         f"{sorted({s.group for s in validation})}"
     )
-    config = TrainConfig(
-        encoder=args.encoder,
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        crop_size=args.crop,
-        crops_per_image=args.crops_per_image,
-        scale=args.scale,
-        num_workers=args.workers,
-        device=args.device,
-        seed=args.seed,
-        tile_size=512,
-        tile_overlap=64,
-    )
-    label_sources: dict[str, list[Sample]] = {}
-    if args.labels in ("both", "propagated"):
-        propagated, per_image, quality = propagated_samples(train, args)
+    for labels in sorted({ROWS[n].labels for n in names} - {"dense"}):
+        quality = label_quality(train, make_masks(train, args, labels), len(class_names))
         print(
-            f"propagated labels vs dense on the training tiles: PA {quality['PA']:.2f} "
-            f"mPA {quality['mPA']:.2f} mIoU {quality['mIoU']:.2f}"
-            + (f" ({per_image:.1f} s/image to propagate)" if per_image else " (cached)")
+            f"{labels} masks vs dense on the training tiles: PA {quality['PA']:.2f} "
+            f"mPA {quality['mPA']:.2f} mIoU {quality['mIoU']:.2f}",
+            flush=True,
         )
-        label_sources[f"propagated ({args.points} points)"] = propagated
-    if args.labels in ("both", "dense"):
-        label_sources["dense"] = train
 
-    rows = []
-    for labels, train_samples in label_sources.items():
-        run_dir = args.out / ("dense" if labels == "dense" else "propagated")
-        print(f"training from {labels} masks -> {run_dir}", flush=True)
-        data = SegmentationData(
-            train_samples, validation, class_names, {"dataset": "EilatMixx", "labels": labels}
-        )
-        result = train_segmenter(data, config, run_dir, resume=False)
-        evaluation = evaluate_segmenter(
-            result.last_checkpoint, validation, out_dir=run_dir / "evaluation", device=args.device
-        )
-        per_epoch = float(np.mean([r.seconds for r in result.history]))
-        # Validation mIoU swings by points between epochs at this budget: also show the mean of
-        # the last 5 epochs (the same photos, scored every epoch during training).
-        recent = float(np.mean([100 * r.miou for r in result.history[-5:]]))
-        rows.append((labels, len(train_samples), per_epoch, evaluation.scores.as_percent(), recent))
+    results: dict[str, list[dict]] = {}
+    for name in names:
+        for seed in seeds:
+            print(f"row {name} ({ROWS[name].describe()}), seed {seed}", flush=True)
+            child = [*(argv if argv is not None else sys.argv[1:]), "--child", name, str(seed)]
+            subprocess.run([sys.executable, __file__, *child], check=True)
+            result_path = args.out / "runs" / f"{name}-seed{seed}" / "result.json"
+            results.setdefault(name, []).append(json.loads(result_path.read_text()))
+    print_table(args, results, len(validation))
+    return 0
 
+
+def print_table(args: argparse.Namespace, results: dict[str, list[dict]], tiles: int) -> None:
     print()
     print(
         f"Stage Two on EilatMixx: {args.encoder}, {args.epochs} epochs, scale {args.scale}, "
-        f"crop {args.crop}, {args.crops_per_image} crops/image, device {args.device}; "
-        f"scored on the dense masks of {len(validation)} validation tiles"
+        f"crop {args.crop}, {args.crops_per_image} crops/image, batch {args.batch_size}, "
+        f"device {args.device}, seeds {args.seeds}; scored on the dense masks of {tiles} "
+        "validation tiles; mean over seeds (lowest-highest)"
+        + (f"; settings {json.dumps(args.train_settings)}" if args.train_settings else "")
     )
-    print("| labels | images | s/epoch | PA | mPA | mIoU | mIoU, mean of last 5 epochs |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
-    for labels, images, per_epoch, pct, recent in rows:
+    print("| row | labels, encoder init | PA | mPA | mIoU | mIoU / (a) | s/epoch | peak MiB |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    dense = np.mean([r["mIoU"] for r in results["a"]]) if "a" in results else None
+    for name, runs in results.items():
+        miou = [r["mIoU"] for r in runs]
+        ratio = f"{100 * np.mean(miou) / dense:.1f} %" if dense else "-"
         print(
-            f"| {labels} | {images} | {per_epoch:.1f} | {pct['PA']:.2f} | {pct['mPA']:.2f} "
-            f"| {pct['mIoU']:.2f} | {recent:.2f} |"
+            f"| {name} | {ROWS[name].describe()} | {spread([r['PA'] for r in runs])} "
+            f"| {spread([r['mPA'] for r in runs])} | {spread(miou)} | {ratio} "
+            f"| {np.mean([r['seconds_per_epoch'] for r in runs]):.1f} "
+            f"| {max(r['peak_mib'] for r in runs):.0f} |"
         )
-    if len(rows) == 2 and rows[1][3]["mIoU"] > 0 and rows[1][4] > 0:
-        ratio = rows[0][3]["mIoU"] / rows[1][3]["mIoU"]
-        smoothed = rows[0][4] / rows[1][4]
-        print(
-            f"\nmIoU ratio propagated / dense: {100 * ratio:.1f} % (last epoch), "
-            f"{100 * smoothed:.1f} % (last 5 epochs); paper, UCSD Mosaics: 94 %"
-        )
-    return 0
+    print("\nvalidation mIoU by epoch, mean over seeds (the learning curve):")
+    for name, runs in results.items():
+        curve = np.mean([r["curve"] for r in runs], axis=0)
+        print(f"  {name}: " + " ".join(f"{v:.1f}" for v in curve))
+    print("paper: mIoU ratio PLAS / dense 94 % (UCSD Mosaics); Eilat PLAS masks mIoU 58.33")
 
 
 if __name__ == "__main__":
