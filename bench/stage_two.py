@@ -12,8 +12,10 @@ masks of the validation photos (split by source photo: the first 10 characters o
     b0  PLAS masks from 300 points        random init
 
 Points are sampled from each training tile's dense mask (seed ``--points-seed``) and propagated
-by ``plas.propagate`` with the paper's ensemble; the masks are cached under ``--out`` keyed by
-the Stage One code and settings only, so a rerun after a Stage Two change trains only. Every row
+by ``plas.propagate`` with the paper's ensemble, optimised at 345 pixels wide: the resolution
+Stage Two trains at (``--scale 0.25``), about 9 s a tile on 2 shared cores (690: 16 s). The
+masks are cached under ``--out`` keyed by the Stage One code and settings only, so a rerun after
+a Stage Two change trains only. Every row
 is trained with each of ``--seeds`` (a training seed: init of the decoder, crops, order) in a
 child process of its own, which reports its peak resident memory; the table gives the mean over
 seeds and, in brackets, the lowest and highest. The last epoch's model is scored, so nothing is
@@ -100,8 +102,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--propagation-max-side",
         type=int,
-        default=690,
-        help="the engine optimises on images downscaled to this; 0 = full size",
+        default=345,
+        help="the engine optimises on images downscaled to this (default: the training scale "
+        "of the 1380-pixel tiles); 0 = full size",
     )
     parser.add_argument(
         "--validation-fraction",
@@ -113,6 +116,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument(
+        "--encoder-frozen-epochs",
+        type=int,
+        default=0,
+        help="pretrained rows: epochs at the start in which only the decoder and head learn",
+    )
     parser.add_argument(
         "--train-settings",
         type=json.loads,
@@ -203,6 +212,7 @@ def train_config(args: argparse.Namespace, row: Row, seed: int) -> TrainConfig:
         seed=seed,
         tile_size=512,
         tile_overlap=64,
+        encoder_frozen_epochs=args.encoder_frozen_epochs if row.pretrained == "imagenet" else 0,
         **args.train_settings,
     )
 
@@ -290,6 +300,7 @@ def print_table(args: argparse.Namespace, results: dict[str, list[dict]], tiles:
     print(
         f"Stage Two on EilatMixx: {args.encoder}, {args.epochs} epochs, scale {args.scale}, "
         f"crop {args.crop}, {args.crops_per_image} crops/image, batch {args.batch_size}, "
+        f"pretrained encoders frozen for {args.encoder_frozen_epochs} epochs, "
         f"device {args.device}, seeds {args.seeds}; scored on the dense masks of {tiles} "
         "validation tiles; mean over seeds (lowest-highest)"
         + (f"; settings {json.dumps(args.train_settings)}" if args.train_settings else "")

@@ -159,6 +159,13 @@ class TrainConfig(Strict):
     schedule: Literal["cosine", "constant"] = Field(
         "cosine", description="after warm-up: cosine decay to 0 at the last epoch, or constant"
     )
+    encoder_frozen_epochs: int = Field(
+        0,
+        ge=0,
+        description="a pretrained encoder does not learn for this many epochs at the start: "
+        "the decoder and head learn on ImageNet features first, and a step costs about a third "
+        "on a CPU (no gradients through the encoder)",
+    )
     encoder_batchnorm: Literal["auto", "frozen", "train"] = Field(
         "auto",
         description="'frozen': the encoder's batch-norm layers keep their ImageNet running "
@@ -183,6 +190,11 @@ class TrainConfig(Strict):
             raise ValueError(
                 "pretrained: none starts from random weights, but encoder_weights is set; "
                 "drop one of the two"
+            )
+        if self.pretrained == "none" and self.encoder_frozen_epochs:
+            raise ValueError(
+                "encoder_frozen_epochs keeps a pretrained encoder fixed; with pretrained: none "
+                "the random encoder must learn: set it to 0"
             )
         if (
             self.pretrained == "imagenet"

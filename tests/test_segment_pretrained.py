@@ -205,3 +205,18 @@ def test_encoder_learns_slower_and_rates_warm_up_then_decay() -> None:
     assert factors[10] == pytest.approx(1.0) and 0 < factors[-1] < 0.01
     assert all(a >= b for a, b in zip(factors[9:], factors[10:]))
     assert learning_rate_factor(50, 100, 10, "constant") == 1.0
+
+
+def test_a_frozen_encoder_keeps_its_imagenet_weights_while_the_decoder_learns(
+    tmp_path: Path,
+) -> None:
+    result = train_segmenter(tiny_data(), tiny_config(encoder_frozen_epochs=1), tmp_path)
+    trained, _ = load_segmenter(result.last_checkpoint)
+    start = build_model(tiny_config(), num_classes=3)
+    start_state, trained_state = start.state_dict(), trained.state_dict()
+    encoder = [k for k in start_state if k.startswith("encoder.")]
+    assert all(torch.equal(start_state[k], trained_state[k]) for k in encoder)
+    head = "segmentation_head.0.weight"
+    assert not torch.equal(start_state[head], trained_state[head])
+    with pytest.raises(ValueError, match="with pretrained: none the random encoder must learn"):
+        TrainConfig(pretrained="none", encoder_frozen_epochs=2)

@@ -280,6 +280,9 @@ def _train_mode(model: torch.nn.Module, config: TrainConfig) -> None:
 def _train_one_epoch(model, loader, optimizer, scaler, device, config, schedule) -> float:
     """Mean cross-entropy per labelled pixel (ignore = 255) over one epoch."""
     _train_mode(model, config)
+    encoder_learns = schedule.epoch > config.encoder_frozen_epochs
+    for parameter in model.encoder.parameters():
+        parameter.requires_grad_(encoder_learns)
     loss_sum, labelled_sum = 0.0, 0
     for index, (images, masks) in enumerate(loader):  # [B, 3, S, S], [B, S, S]
         images = images.to(device, non_blocking=True, memory_format=torch.channels_last)
