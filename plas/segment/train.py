@@ -10,7 +10,11 @@ step alone (:func:`learning_rate_factor`), so a resumed run follows the same sch
 For a pretrained encoder (see :class:`~plas.config.TrainConfig`): the encoder learns at a tenth
 of the decoder's rate, both rates warm up over the first epoch and then decay along a cosine,
 and the encoder's batch-norm layers keep their ImageNet statistics, because a batch of 4 crops
-estimates them badly.
+estimates them badly; ``encoder_frozen_epochs`` lets the decoder learn on fixed ImageNet features
+first. Measured on EilatMixx (bench/stage_two.py, dense masks, 8 epochs of 17 steps on 2 CPU
+cores, one seed), these settings, the paper's plain Adam (1e-3 everywhere, constant, batch norm
+trained) and a frozen encoder all reach 6-7 validation mIoU: at a CPU budget the number of steps
+decides, so the frozen encoder, a third of the cost per step, buys the most.
 """
 
 from __future__ import annotations
@@ -229,7 +233,7 @@ def parameter_groups(model: torch.nn.Module, config: TrainConfig) -> list[dict[s
     encoder_ids = {id(p) for p in encoder}
     rest = [p for p in model.parameters() if id(p) not in encoder_ids]
     return [
-        {"params": encoder, "lr": encoder_rate, "base_lr": encoder_rate, "name": "encoder"},
+        {"params": encoder, "lr": encoder_rate, "base_lr": encoder_rate},
         {"params": rest, "lr": config.learning_rate, "base_lr": config.learning_rate},
     ]
 
