@@ -72,10 +72,11 @@ propagation:                     # Stage One; every key has the paper's default 
     max_steps: 50
 
 training:                        # Stage Two, DeepLabv3+
-  encoder: resnet18
-  epochs: 2
-  batch_size: 2
+  encoder: efficientnet-lite0    # ImageNet weights from an installed package; pretrained: none = random init
+  epochs: 10
+  batch_size: 4
   crop_size: 128
+  crops_per_image: 4
 
 compute:
   scheduler_address: null        # a running Dask scheduler, e.g. tcp://10.0.0.5:8786; null = local cluster
