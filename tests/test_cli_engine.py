@@ -255,9 +255,12 @@ def test_propagate_with_the_survey_rule_matches_the_library(survey: Path, tmp_pa
     encoder = build_encoder(engine)
     features, classes = point_features(images, [points[n] for n in TILES], engine, encoder)
     classifier = fit_survey_classifier(features, classes, len(labelset))
-    for name, image in zip(TILES, images, strict=True):
-        expected = propagate(image, points[name], config, survey_classifier=classifier).mask
-        assert np.array_equal(read_index_mask(out / name), expected)
+    # One engine call for both tiles, as the command's --batch 2 makes (see the test above).
+    expected = propagate(
+        images, [points[n] for n in TILES], config, batch_size=2, survey_classifier=classifier
+    )
+    for name, result in zip(TILES, expected, strict=True):
+        assert np.array_equal(read_index_mask(out / name), result.mask)
 
 
 def write_mask(path: Path, values: list[list[int]]) -> None:

@@ -272,7 +272,9 @@ def encode(
     features = features.reshape(batch, grid.height * grid.width, -1)
     norm = torch.linalg.vector_norm(features, dim=-1).mean(dim=1)  # [B]
     divisor = torch.where(norm > 0, norm, torch.ones_like(norm))[:, None, None]
-    with torch.inference_mode():  # the encoder's output is an inference tensor
+    if features.requires_grad:  # encoder training: autograd needs the ReLU output as it was
+        return features / divisor
+    with torch.inference_mode():  # the engine's encoder output is an inference tensor
         return features.div_(divisor)  # in place: only this function's intermediates change
 
 
