@@ -231,9 +231,11 @@ def main() -> None:
     alone = engine_alone(archive, args.engine_images)
     print(f"\nplas run --no-train, demo images 320x240, ensemble, {args.workers} workers x 1 thread, "
           f"{os.cpu_count()} CPUs; engine alone at one thread: {alone:.3f} s/image")  # fmt: skip
-    print("| images | wall s | wall s/image | target (engine alone / workers) | engine s/image "
-          "in workers | vs alone | overhead % | flow peak RSS MB | rerun wall s | "
-          "grown +10 % wall s (computed) |")
+    print(
+        "| images | wall s | wall s/image | target (engine alone / workers) | engine s/image "
+        "in workers | vs alone | overhead % | flow peak RSS MB | rerun wall s | "
+        "grown +10 % wall s (computed) |"
+    )
     print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     for size, wall, on_workers, overhead, rss, rerun, grown_wall, computed in rows:
         grown_text = "" if grown_wall is None else f"{grown_wall:.1f} ({computed})"
