@@ -204,8 +204,8 @@ def loss_and_gradient(
     gradient = _pull(d_logits.addcmul_(mu, -2 / inv_t), rows, centres).mul_(inv_t / norm)
     gradient[..., :2] += xy_part
 
-    _, mu_points, _ = point_scratch.views(problems)
-    _memberships(point_rows, centres, inv_xy, inv_t, point_scratch.distance[:problems], mu_points)
+    point_distance, mu_points, _ = point_scratch.views(problems)
+    _memberships(point_rows, centres, inv_xy, inv_t, point_distance, mu_points)
     pairs = counts.to(mu_points.dtype).square().clamp_min(1)[:, None, None]
     conflict_pull = conflicts @ mu_points / pairs  # [A, Q, K]
     conflict = (conflict_pull * mu_points).sum(dim=(1, 2))
