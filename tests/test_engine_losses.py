@@ -127,8 +127,8 @@ def test_adam_matches_torch_adam_per_row_with_its_own_lr():
     lrs = torch.tensor([0.1, 0.01], dtype=torch.float64)
     ours = _Adam(start)
     params = start.clone()
-    for grad in grads:
-        params = ours.step(torch.arange(2), params, grad, lrs)
+    for count, grad in enumerate(grads, start=1):
+        params = ours.step(torch.arange(2), params, grad, lrs, count)
     for row in range(2):
         reference = start[row].clone().requires_grad_()
         optimiser = torch.optim.Adam([reference], lr=float(lrs[row]))
@@ -141,7 +141,7 @@ def test_adam_matches_torch_adam_per_row_with_its_own_lr():
 def test_plateau_matches_torch_scheduler_and_stops_below_threshold():
     config = EngineConfig()
     losses = [5.0, 4.0, 4.2, 4.1, 3.0, 3.5, 3.6, 3.7, 2.0, 2.5, 2.6, 2.7, 2.8, 2.9]
-    ours = _Plateau(1, config, torch.device("cpu"))
+    ours = _Plateau(1, config)
     param = torch.zeros(1, requires_grad=True)
     optimiser = torch.optim.Adam([param], lr=config.learning_rate)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
@@ -151,9 +151,9 @@ def test_plateau_matches_torch_scheduler_and_stops_below_threshold():
         min_lr=config.min_learning_rate,
     )
     for value in losses:
-        ours.step(torch.tensor([0]), torch.tensor([value]))
+        ours.step([0], [value])
         scheduler.step(value)
         lr = optimiser.param_groups[0]["lr"]
-        assert ours.lr[0].item() == lr
+        assert ours.lr[0] == lr
         assert bool(ours.stopped[0]) == (lr < config.stop_learning_rate)
     assert bool(ours.stopped[0]) and math.isclose(lr, 1e-4)

@@ -94,9 +94,11 @@ def test_grid_follows_aspect_ratio_and_agrees_with_scaling_and_centres(shape, gr
     cells = grid.cell_of_pixels()
     assert torch.bincount(cells, minlength=grid.num_cells).min() >= 1
     # Each centre is its cell's mean X: one X unit per cell, the scaling the losses use.
+    x_sums = torch.zeros(grid.num_cells, dtype=torch.float64).index_add_(
+        0, cells, xy[:, 0].double()
+    )
     torch.testing.assert_close(
-        centres[0, :, 0],
-        torch.zeros(grid.num_cells).index_add_(0, cells, xy[:, 0]) / torch.bincount(cells).float(),
+        centres[0, :, 0].double(), x_sums / torch.bincount(cells), rtol=1e-6, atol=1e-6
     )
 
 

@@ -52,23 +52,35 @@ def assign_pixels(
     x_range = source.x[slot_columns].amin(1), source.x[slot_columns].amax(1)  # [tiles_x] each
     member_of = torch.arange(members, device=device)[None, :, None]
     labels = torch.empty(members, source.height * width, dtype=torch.int32, device=device)
+    # Buffers for the largest band, viewed smaller for the last: no per-band allocation.
+    band_slots = tiles_x * TILE * TILE
+    t_buffer = torch.empty(band_slots * (dims - 2), device=device)
+    score_buffer = torch.empty(band_slots * members * count, device=device)
     for start, xy, features in source.bands(rows=TILE):
         rows, top = xy.shape[0] // width, start // width
         band_rows = torch.arange(rows, device=device)[None, :, None] * width
         slots = (band_rows + slot_columns[:, None, :]).reshape(-1)  # [tiles_x * rows * TILE]
-        pixel_t = features.index_select(0, slots).view(tiles_x, rows * TILE, -1)
+        pixel_t = torch.index_select(
+            features, 0, slots, out=t_buffer[: slots.numel() * (dims - 2)].view(slots.numel(), -1)
+        ).view(tiles_x, rows * TILE, -1)
         pixel_xy = xy.index_select(0, slots).view(tiles_x, rows * TILE, 2)
         y_range = source.y[top], source.y[top + rows - 1]
         gap = _squared_gap(centres[..., :2], x_range, y_range)  # [M, tiles_x, K]
         nearest = gap.topk(min(count + 1, k), dim=-1, largest=False)
         candidates = nearest.indices[..., :count].transpose(0, 1)  # [tiles_x, M, L]
         chosen = weights[member_of, candidates].reshape(tiles_x, members * count, dims)
-        scores = torch.baddbmm(
-            bias[member_of, candidates].reshape(tiles_x, members * count, 1),
+        chosen_xy_bias = torch.cat(
+            (chosen[..., :2], bias[member_of, candidates].reshape(tiles_x, members * count, 1)),
+            dim=2,
+        )
+        pixel_xy_one = torch.cat((pixel_xy, torch.ones_like(pixel_xy[..., :1])), dim=2)
+        scores = score_buffer[: tiles_x * members * count * rows * TILE]
+        scores = torch.bmm(
             chosen[..., 2:],
             pixel_t.transpose(1, 2),
+            out=scores.view(tiles_x, members * count, rows * TILE),
         )  # [tiles_x, M * L, pixels]
-        scores.baddbmm_(chosen[..., :2], pixel_xy.transpose(1, 2))
+        scores.baddbmm_(chosen_xy_bias, pixel_xy_one.transpose(1, 2))
         best, local = scores.view(tiles_x, members, count, -1).max(dim=2)  # [tiles_x, M, pixels]
         winner = torch.gather(candidates, 2, local)
         if count < k:
@@ -119,7 +131,7 @@ def connected_segments(
         mergeable[segments.ravel()[protected_pixels]] = False
         if not mergeable.any() or count == 1:
             break
-        source, target, border = _borders(segments, mergeable)
+        source, target, border = segment_borders(segments, mergeable)
         if source.size == 0:
             break
         # Longest shared border first, then the larger neighbour, then the lower id.
@@ -134,8 +146,12 @@ def connected_segments(
     return segments.astype(np.int32)
 
 
-def _borders(segments: np.ndarray, mergeable: np.ndarray):
-    """(segment, neighbour, shared border length) for every mergeable segment's neighbours."""
+def segment_borders(
+    segments: np.ndarray, keep: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(segment, neighbour, shared border length in pixel edges), each pair in both directions,
+    over 4-neighbours of ``segments [H, W]`` (ids 0..S-1); with ``keep [S]`` only the pairs whose
+    first segment it marks."""
     pairs = []
     for a, b in (
         (segments[:, :-1], segments[:, 1:]),
@@ -144,9 +160,10 @@ def _borders(segments: np.ndarray, mergeable: np.ndarray):
         a, b = a.ravel(), b.ravel()
         differ = a != b
         a, b = a[differ], b[differ]
-        pairs.append(np.stack((a, b))[:, mergeable[a]])
-        pairs.append(np.stack((b, a))[:, mergeable[b]])
-    pairs = np.concatenate(pairs, axis=1)
-    count = mergeable.size
+        for first, second in ((a, b), (b, a)):
+            chosen = slice(None) if keep is None else keep[first]
+            pairs.append(np.stack((first[chosen], second[chosen])))
+    pairs = np.concatenate(pairs, axis=1).astype(np.int64)
+    count = int(segments.max()) + 1
     keys, border = np.unique(pairs[0] * count + pairs[1], return_counts=True)
     return keys // count, keys % count, border

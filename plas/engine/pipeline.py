@@ -9,15 +9,17 @@ batch, and two images of one batch never share a pixel sequence.
 from __future__ import annotations
 
 import contextlib
+import functools
 import time
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
 from torch import nn
 
-from plas.config import PropagationConfig
+from plas.config import EngineConfig, MemberConfig, PropagationConfig
 from plas.engine.assign import assign_pixels, connected_segments
 from plas.engine.density import conflict_scale
 from plas.engine.ensemble import vote
@@ -146,6 +148,43 @@ def _validate(index: int, image: object, points: object) -> None:
             )
 
 
+def _segments_and_mask(
+    member_labels: np.ndarray,
+    member: MemberConfig,
+    *,
+    flat_points: np.ndarray,
+    point_classes: np.ndarray,
+    source: FullResolutionFeatures,
+    min_size: int,
+    engine: EngineConfig,
+    survey_classifier: SurveyClassifier | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One member's connected segments [H, W] and mask [H, W] from its pixel labels [H * W]."""
+    segments = connected_segments(
+        member_labels.reshape(source.height, source.width), flat_points, min_size
+    )
+    classes = segment_classes(
+        segments, flat_points, point_classes, source, member, engine, survey_classifier
+    )
+    return segments, classes[segments]
+
+
+def _map_members(
+    function: Callable[[np.ndarray, MemberConfig], tuple[np.ndarray, np.ndarray]],
+    labels: np.ndarray,
+    members: tuple[MemberConfig, ...],
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``function(labels[m], members[m])`` for every member, on up to torch's thread count of
+    threads: segments and their classes are single-threaded NumPy and SciPy work that releases
+    the GIL, so members overlap on the cores the GEMMs use (each pool thread runs torch on one
+    thread of its own)."""
+    workers = min(len(members), torch.get_num_threads())
+    if workers <= 1:
+        return [function(m, member) for m, member in zip(labels, members, strict=True)]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(function, labels, members))
+
+
 @contextlib.contextmanager
 def cuda_precision(device: torch.device):
     """On CUDA, TF32 for the encoder's cuDNN convolutions only; matmuls stay fp32 (restored
@@ -211,19 +250,19 @@ def _propagate_batch(
     for b, image_points in enumerate(points):
         source = FullResolutionFeatures(features[b], grid, height, width)
         labels = assign_pixels(source, centres[b], sigma_xy, sigma_t).cpu().numpy()  # [M, N]
-        flat_points = image_points.rows.astype(np.int64) * width + image_points.cols
-        segments = np.stack(
-            [connected_segments(m.reshape(height, width), flat_points, min_size) for m in labels]
-        )  # [M, H, W]
         lap("assign")
-        masks = np.stack(
-            [
-                segment_classes(
-                    m, flat_points, image_points.classes, source, member, engine, survey_classifier
-                )[m]
-                for m, member in zip(segments, members, strict=True)
-            ]
-        )  # [M, H, W]
+        member_mask = functools.partial(
+            _segments_and_mask,
+            flat_points=image_points.rows.astype(np.int64) * width + image_points.cols,
+            point_classes=image_points.classes,
+            source=source,
+            min_size=min_size,
+            engine=engine,
+            survey_classifier=survey_classifier,
+        )
+        per_member = _map_members(member_mask, labels, members)
+        segments = np.stack([segments for segments, _ in per_member])  # [M, H, W]
+        masks = np.stack([mask for _, mask in per_member])  # [M, H, W]
         lap("propagate")
         mask, agreement = vote(masks, config.tie_break)
         if len(image_points) == 0:

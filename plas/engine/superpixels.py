@@ -8,6 +8,7 @@ and stops on its own; a stopped problem drops out of the computation.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -63,17 +64,28 @@ class PointFeatures:
 
 def initial_centres(xy: torch.Tensor, features: torch.Tensor, grid: Grid) -> torch.Tensor:
     """Mean [X, Y, T] of each grid cell: float [B, K, 2 + C_T] from ``xy [N, 2]`` and
-    ``features [B, N, C_T]``."""
+    ``features [B, N, C_T]``.
+
+    The cells are a product of row bands and column bands, so the sums run over rows, then
+    columns: each step adds whole contiguous slabs (a per-pixel scatter took 20x longer).
+    """
     batch = features.shape[0]
-    cells = grid.cell_of_pixels(features.device)  # [N]
-    count = torch.bincount(cells, minlength=grid.num_cells).float()[:, None]  # [K, 1]
-    xy_sum = torch.zeros(grid.num_cells, 2, device=xy.device, dtype=xy.dtype).index_add_(
-        0, cells, xy
-    )
-    feature_sum = torch.zeros(
-        batch, grid.num_cells, features.shape[2], device=features.device, dtype=features.dtype
-    ).index_add_(1, cells, features)
-    return torch.cat((xy_sum.expand(batch, -1, -1), feature_sum), dim=2) / count
+    device = features.device
+    row_band = torch.arange(grid.height, device=device) * grid.rows // grid.height  # [H]
+    col_band = torch.arange(grid.width, device=device) * grid.cols // grid.width  # [W]
+    count = torch.outer(
+        torch.bincount(row_band, minlength=grid.rows), torch.bincount(col_band, minlength=grid.cols)
+    ).view(grid.num_cells, 1)
+
+    def cell_sums(values: torch.Tensor) -> torch.Tensor:  # [B, H * W, C] -> [B, K, C]
+        per_pixel = values.view(values.shape[0], grid.height, grid.width, values.shape[2])
+        by_rows = values.new_zeros(values.shape[0], grid.rows, grid.width, values.shape[2])
+        by_rows.index_add_(1, row_band, per_pixel)
+        sums = values.new_zeros(values.shape[0], grid.rows, grid.cols, values.shape[2])
+        return sums.index_add_(2, col_band, by_rows).view(values.shape[0], grid.num_cells, -1)
+
+    xy_means = (cell_sums(xy[None]) / count).expand(batch, -1, -1)
+    return torch.cat((xy_means.to(features.dtype), cell_sums(features) / count), dim=2)
 
 
 def feature_scale(
@@ -103,10 +115,9 @@ class Scratch:
     def __init__(self, problems: int, rows: int, k: int, device: torch.device) -> None:
         self.distance = torch.empty(problems, rows, k, device=device)
         self.mu = torch.empty(problems, rows, k, device=device)
-        self.work = torch.empty(problems, rows, k, device=device)
 
-    def views(self, problems: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        return self.distance[:problems], self.mu[:problems], self.work[:problems]
+    def views(self, problems: int) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.distance[:problems], self.mu[:problems]
 
 
 def _memberships(
@@ -117,45 +128,32 @@ def _memberships(
     distance: torch.Tensor,
     mu: torch.Tensor,
 ) -> None:
-    """|F_r - S_k|^2 into ``distance`` and the soft memberships into ``mu`` (both [A, R, K]).
+    """st (|F_r - S_k|^2 - |F_r|^2) into ``distance`` and the soft memberships into ``mu`` (both
+    [A, R, K]): one GEMM of full depth and one of depth 3.
 
-    The logits are -(st |F - S|^2 + (sx - st) |F_xy - S_xy|^2) / 2; dropping what is constant
-    per row (it cancels in the softmax and its floor) leaves st-scaled ``distance``, a constant
-    per centre and a rank-2 product in X, Y: one GEMM of full depth per call.
-    ``rows [A, R, D + 1]`` (X, Y, T, then a column of ones), ``centres [A, K, D]``;
-    ``inv_xy``, ``inv_t`` are 1 / sigma^2 as [A, 1, 1].
+    The logit is -(st |F - S|^2 + (sx - st) |F_xy - S_xy|^2) / 2; the per-row terms |F_r|^2
+    cancel in the softmax and its floor, which leaves -distance / 2 plus a rank-3 product of
+    [1, X, Y]. ``rows [A, R, 1 + D]`` (:func:`with_ones`), ``centres [A, K, D]``; ``inv_xy``,
+    ``inv_t`` are 1 / sigma^2 as [A, 1, 1].
     """
-    dims = centres.shape[2]
-    features = rows[..., :dims]
-    torch.add(
-        torch.linalg.vector_norm(features, dim=-1, keepdim=True).square_(),
-        centres.square().sum(-1)[:, None, :],
-        out=distance,
-    )
-    distance.baddbmm_(features, centres.transpose(1, 2), alpha=-2)  # |F - S|^2
-    xy_factor = -0.5 * (inv_xy - inv_t)  # [A, 1, 1]
-    per_centre = xy_factor * centres[:, None, :, :2].square().sum(-1)  # [A, 1, K]
-    torch.addcmul(per_centre, distance, -0.5 * inv_t, out=mu)
-    mu.baddbmm_(rows[..., :2] * (-2 * xy_factor), centres[..., :2].transpose(1, 2))
+    to_distance = torch.cat((centres.square().sum(-1, keepdim=True), -2 * centres), dim=-1)
+    torch.bmm(rows, to_distance.transpose(1, 2).mul_(inv_t), out=distance)
+    xy = centres[..., :2]
+    to_xy = torch.cat((-0.5 * xy.square().sum(-1, keepdim=True), xy), dim=-1) * (inv_xy - inv_t)
+    torch.baddbmm(distance, rows[..., :3], to_xy.transpose(1, 2), beta=-0.5, out=mu)
     floored_softmax_(mu)
 
 
 def _pull(coefficients: torch.Tensor, rows: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
     """sum_r c_rk (F_r - S_k) per centre, [A, K, D]: one GEMM, whose column of ones gives
-    sum_r c_rk. ``coefficients [A, R, K]``, ``rows [A, R, D + 1]``, ``centres [A, K, D]``."""
-    pulled = coefficients.transpose(1, 2) @ rows  # [A, K, D + 1]
-    return pulled[..., :-1].sub_(centres * pulled[..., -1:])
-
-
-def _pull_xy(coefficients: torch.Tensor, rows: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
-    """:func:`_pull` of the X, Y columns only, [A, K, 2]."""
-    pulled = coefficients.transpose(1, 2) @ rows[..., :2]  # [A, K, 2]
-    return pulled.sub_(centres[..., :2] * coefficients.sum(1)[..., None])
+    sum_r c_rk. ``coefficients [A, R, K]``, ``rows [A, R, 1 + D]``, ``centres [A, K, D]``."""
+    pulled = (rows.transpose(1, 2) @ coefficients).transpose(1, 2)  # [A, K, 1 + D]; MKL is
+    return pulled[..., 1:].sub_(centres * pulled[..., :1])  # ~25 % faster in this order
 
 
 def with_ones(rows: torch.Tensor) -> torch.Tensor:
-    """``rows [A, R, D]`` with a column of ones appended: the layout the loss takes."""
-    return torch.cat((rows, torch.ones_like(rows[..., :1])), dim=-1)
+    """``rows [A, R, D]`` after a column of ones: the layout [1, X, Y, T] the loss takes."""
+    return torch.cat((torch.ones_like(rows[..., :1]), rows), dim=-1)
 
 
 def loss_and_gradient(
@@ -179,8 +177,9 @@ def loss_and_gradient(
     The gradient is written out (softmax backward included) rather than taped. With g the loss's
     derivative by the logits, d logit_pk / d S_k = s (F_p - S_k) and d |F_p - S_k|^2 / d S_k =
     2 (S_k - F_p), so every term is sum_p c_pk (F_p - S_k) with c = s g - 2 mu / (P K): one GEMM
-    over the pixels and one over the points (:func:`_pull`), plus their rank-2 X, Y parts.
-    ``rows [A, P, D + 1]`` and ``point_rows [A, Q, D + 1]`` (:func:`with_ones`), ``conflicts
+    over the pixels and one over the points (:func:`_pull`). The pixels' X, Y part also needs
+    mu's own pull, a GEMM three columns wide; the points' comes with their GEMM.
+    ``rows [A, P, 1 + D]`` and ``point_rows [A, Q, 1 + D]`` (:func:`with_ones`), ``conflicts
     [A, Q, Q]`` (symmetric, 0 for padding), ``counts [A]``, ``centres [A, K, D]``; sigmas and
     ``weight`` [A]; scratch for the pixels and for the points (:class:`Scratch`; fresh if None).
     Returns ``(loss [A], distortion [A], conflict [A], gradient [A, K, D])``.
@@ -190,29 +189,32 @@ def loss_and_gradient(
     norm = pixels * k
     scratch = scratch or Scratch(problems, pixels, k, rows.device)
     point_scratch = point_scratch or Scratch(problems, point_rows.shape[1], k, rows.device)
-    inv_xy = (1 / sigma_xy.square()).to(rows.dtype)[:, None, None]
-    inv_t = (1 / sigma_t.square()).to(rows.dtype)[:, None, None]
-    distance, mu, work = scratch.views(problems)
-    _memberships(rows, centres, inv_xy, inv_t, distance, mu)
-    weighted = torch.mul(mu, distance, out=work)  # [A, P, K]
-    row_totals = weighted.sum(-1, keepdim=True)  # [A, P, 1]
-    distortion = row_totals.sum(dim=(1, 2)) / norm
-    # The softmax backward of the distortion, times P K: mu (d - E_mu[d]).
-    d_logits = weighted.addcmul_(mu, row_totals, value=-1)
-    xy_part = _pull_xy(d_logits, rows, centres).mul_((inv_xy - inv_t) / norm)
-    # c = (st d_logits - 2 mu) / (P K), as st / (P K) (d_logits - 2 mu / st).
-    gradient = _pull(d_logits.addcmul_(mu, -2 / inv_t), rows, centres).mul_(inv_t / norm)
-    gradient[..., :2] += xy_part
+    scale = feature_scale(centres, sigma_xy, sigma_t).to(rows.dtype)  # [A, 1, D]
+    inv_xy, inv_t = scale[..., :1], scale[..., -1:]  # [A, 1, 1]
 
-    point_distance, mu_points, _ = point_scratch.views(problems)
-    _memberships(point_rows, centres, inv_xy, inv_t, point_distance, mu_points)
+    distance, mu = scratch.views(problems)  # distance: st (d - |F_p|^2), d = |F_p - S_k|^2
+    _memberships(rows, centres, inv_xy, inv_t, distance, mu)
+    weighted = distance.mul_(mu)  # [A, P, K]
+    row_totals = weighted.sum(-1, keepdim=True)  # [A, P, 1]: st (E_mu[d] - |F_p|^2)
+    square_totals = torch.linalg.vector_norm(rows, dim=(1, 2)).square_() - pixels  # sum |F_p|^2
+    distortion = (row_totals.sum(dim=(1, 2)) / inv_t[:, 0, 0] + square_totals) / norm
+    # c P K = mu (st (d - E_mu[d]) - 2) (|F_p|^2 cancels); the X, Y part of the logits pulls
+    # st mu (d - E_mu[d]) alone: c P K plus 2 mu.
+    coefficients = weighted.addcmul_(mu, row_totals + 2, value=-1)
+    gradient = _pull(coefficients, rows, centres).mul_(scale / inv_t)  # [A, K, D]
+    mu_sums = (rows[..., :3].transpose(1, 2) @ mu).transpose(1, 2)  # [A, K, 3]: 1, X, Y
+    mu_xy = mu_sums[..., 1:].sub_(centres[..., :2] * mu_sums[..., :1])
+    gradient[..., :2] += mu_xy.mul_(2 * (inv_xy - inv_t) / inv_t)
+    gradient.div_(norm)
+
+    _, mu_points = point_scratch.views(problems)
+    _memberships(point_rows, centres, inv_xy, inv_t, *point_scratch.views(problems))
     pairs = counts.to(mu_points.dtype).square().clamp_min(1)[:, None, None]
     conflict_pull = conflicts @ mu_points / pairs  # [A, Q, K]
     conflict = (conflict_pull * mu_points).sum(dim=(1, 2))
     g_points = 2 * weight[:, None, None] * conflict_pull  # d (lambda conflict) / d mu_points
     d_points = mu_points * (g_points - (g_points * mu_points).sum(-1, keepdim=True))
-    gradient += _pull(d_points, point_rows, centres).mul_(inv_t)
-    gradient[..., :2] += _pull_xy(d_points, point_rows, centres).mul_(inv_xy - inv_t)
+    gradient += _pull(d_points, point_rows, centres).mul_(scale)
     return distortion + weight * conflict, distortion, conflict, gradient
 
 
@@ -254,44 +256,57 @@ def optimise_centres(
     x_max, y_max = (grid.width - 1) * grid.x_scale, (grid.height - 1) * grid.y_scale
 
     flat_features = features.reshape(-1, features.shape[2])  # [B N, C_T]
-    point_rows = with_ones(torch.cat((points.xy, points.features), dim=-1))  # [B, Q, D + 1]
+    point_rows = with_ones(torch.cat((points.xy, points.features), dim=-1))  # [B, Q, 1 + D]
     k, dims = centres.shape[1:]
     per_step = draws.shape[2]
-    rows = torch.ones(problems, per_step, dims + 1, device=device)  # the last column stays 1
+    rows = torch.ones(problems, per_step, 1 + dims, device=device)  # the first column stays 1
+    staging = torch.empty(problems * per_step, flat_features.shape[1], device=device)
     scratch = Scratch(problems, per_step, k, device)
     point_scratch = Scratch(problems, point_rows.shape[1], k, device)
 
-    def loss_of(active: torch.Tensor, live: torch.Tensor, pixels: torch.Tensor):
-        images = image_of[active]
-        drawn = _gather_rows(xy, flat_features, images, pixels, num_pixels, rows[: len(active)])
+    problem_point_rows = point_rows[image_of]  # [BM, Q, 1 + D]
+    problem_conflicts, problem_counts = points.conflicts[image_of], points.counts[image_of]
+
+    flat_draws = draws + (image_of * num_pixels)[:, None, None]  # into flat_features
+
+    def loss_of(which: slice | torch.Tensor, live: torch.Tensor, draw: int | torch.Tensor):
+        pixels, flat_pixels = draws[which, draw], flat_draws[which, draw]
+        drawn = _gather_rows(xy, flat_features, pixels, flat_pixels, rows[: len(live)], staging)
         return loss_and_gradient(
-            drawn, point_rows[images], points.conflicts[images], points.counts[images], live,
-            sigma_xy[active], sigma_t[active], weight[active], scratch, point_scratch,
+            drawn, problem_point_rows[which], problem_conflicts[which], problem_counts[which],
+            live, sigma_xy[which], sigma_t[which], weight[which], scratch, point_scratch,
         )  # fmt: skip
 
     adam = _Adam(centres)
-    plateau = _Plateau(problems, config, device)
+    plateau = _Plateau(problems, config)
     best = centres.clone()
-    best_loss = torch.full((problems,), float("inf"), device=device)
-    evaluated = torch.zeros(problems, dtype=torch.long, device=device)  # draws used so far
+    best_loss = [math.inf] * problems
+    evaluated = [0] * problems  # draws used so far
     for step in range(1, config.max_steps + 1):
-        active = torch.nonzero(~plateau.stopped).squeeze(1)  # [A]
-        if active.numel() == 0:
+        active = [row for row in range(problems) if not plateau.stopped[row]]
+        if not active:
             break
+        # While every problem runs, a slice: views instead of ~20 index copies.
+        which = slice(None) if len(active) == problems else torch.tensor(active, device=device)
         if step % config.clamp_every == 0:
             centres[:, :, 0].clamp_(0, x_max)
             centres[:, :, 1].clamp_(0, y_max)
-        live = centres[active]  # [A, K, D], a copy
-        loss, _, _, gradient = loss_of(active, live, draws[active, step - 1])
-        improved = loss < best_loss[active]
-        best[active[improved]] = live[improved]
-        best_loss[active] = torch.minimum(best_loss[active], loss)
-        centres[active] = adam.step(active, live, gradient, plateau.lr[active])
-        plateau.step(active, loss)
-        evaluated[active] = step
-    all_problems = torch.arange(problems, device=device)
-    final_loss = loss_of(all_problems, centres, draws[all_problems, evaluated])[0]
-    final_is_best = final_loss < best_loss
+        live = centres[which]  # [A, K, D]; read before the update below
+        loss, _, _, gradient = loss_of(which, live, step - 1)
+        losses = loss.tolist()  # the bookkeeping of a few numbers runs in Python
+        improved = [i for i, row in enumerate(active) if losses[i] < best_loss[row]]
+        if improved:
+            index = torch.tensor(improved, device=device)
+            best[torch.tensor(active, device=device)[index]] = live[index]
+        lr = torch.tensor([plateau.lr[row] for row in active], dtype=torch.float64)
+        centres[which] = adam.step(which, live, gradient, lr.to(device), step)
+        for row, value in zip(active, losses, strict=True):
+            best_loss[row] = min(best_loss[row], value)
+            evaluated[row] = step
+        plateau.step(active, losses)
+    every = torch.arange(problems, device=device)
+    final_loss = loss_of(every, centres, torch.tensor(evaluated, device=device))[0]
+    final_is_best = final_loss < torch.tensor(best_loss, device=device, dtype=final_loss.dtype)
     best[final_is_best] = centres[final_is_best]
     return best.reshape(batch, num_members, *best.shape[1:])
 
@@ -299,17 +314,19 @@ def optimise_centres(
 def _gather_rows(
     xy: torch.Tensor,
     flat_features: torch.Tensor,
-    images: torch.Tensor,
     pixels: torch.Tensor,
-    num_pixels: int,
+    flat_pixels: torch.Tensor,
     out: torch.Tensor,
+    staging: torch.Tensor,
 ) -> torch.Tensor:
-    """[X, Y, T] of the drawn ``pixels [A, P]`` of each problem's image ``images [A]`` into
-    ``out [A, P, D + 1]`` (its last column is left as it is), from ``xy [N, 2]`` and
-    ``flat_features [B * N, C_T]``."""
-    flat = (images[:, None] * num_pixels + pixels).reshape(-1)
-    out[..., :2] = xy[pixels]
-    out[..., 2:-1] = flat_features.index_select(0, flat).view(*pixels.shape, -1)
+    """[X, Y, T] of the drawn ``pixels [A, P]`` (``flat_pixels``: the same, offset by their
+    image into ``flat_features [B * N, C_T]``) into ``out [A, P, 1 + D]`` (its first column is
+    left as it is), from ``xy [N, 2]``, through ``staging [>= A * P, C_T]``: an index_select
+    into a fresh tensor faults its pages in again at every step (4x slower at 9,000 rows)."""
+    flat = flat_pixels.reshape(-1)
+    gathered = torch.index_select(flat_features, 0, flat, out=staging[: flat.numel()])
+    out[..., 1:3] = xy[pixels]
+    out[..., 3:] = gathered.view(*pixels.shape, -1)
     return out
 
 
@@ -330,50 +347,55 @@ def _pixel_draws(
 
 
 class _Adam:
-    """torch.optim.Adam's update, per problem: each row has its own step count and lr."""
+    """torch.optim.Adam's update, per problem: each row has its own lr. Rows that step together
+    have taken equally many steps (a problem stops for good), so the bias corrections are
+    shared."""
 
     def __init__(self, params: torch.Tensor) -> None:
         self.mean = torch.zeros_like(params)
         self.square = torch.zeros_like(params)
-        self.steps = torch.zeros(params.shape[0], dtype=torch.float64, device=params.device)
 
     def step(
-        self, rows: torch.Tensor, params: torch.Tensor, gradient: torch.Tensor, lr: torch.Tensor
+        self,
+        rows: slice | torch.Tensor,
+        params: torch.Tensor,
+        gradient: torch.Tensor,
+        lr: torch.Tensor,
+        count: int,
     ) -> torch.Tensor:
+        """Updated ``params`` of ``rows`` at their ``count``-th step, with ``lr [A]``."""
         beta1, beta2 = ADAM_BETAS
-        self.steps[rows] += 1
         mean = self.mean[rows].mul_(beta1).add_(gradient, alpha=1 - beta1)
         square = self.square[rows].mul_(beta2).addcmul_(gradient, gradient, value=1 - beta2)
-        self.mean[rows], self.square[rows] = mean, square
-        steps = self.steps[rows]
-        correction1 = (1 - beta1**steps)[:, None, None]
-        correction2 = (1 - beta2**steps)[:, None, None]
-        denominator = (square.sqrt() / correction2.sqrt().to(square.dtype)).add_(ADAM_EPS)
-        step_size = (lr[:, None, None] / correction1).to(params.dtype)
+        if not isinstance(rows, slice):  # a slice updated the state in place
+            self.mean[rows], self.square[rows] = mean, square
+        denominator = square.sqrt().div_(math.sqrt(1 - beta2**count)).add_(ADAM_EPS)
+        step_size = (lr / (1 - beta1**count)).to(params.dtype)[:, None, None]
         return params - step_size * mean / denominator
 
 
 class _Plateau:
     """ReduceLROnPlateau (mode min, relative threshold 1e-4, no cooldown) per problem, plus the
-    authors' stop once the lr falls below ``stop_learning_rate``. Learning rates stay float64 so
-    the decay hits the same values as Python floats do in torch's scheduler."""
+    authors' stop once the lr falls below ``stop_learning_rate``. A handful of numbers per
+    step, kept as Python floats: the same values torch's scheduler computes."""
 
-    def __init__(self, problems: int, config: EngineConfig, device: torch.device) -> None:
+    def __init__(self, problems: int, config: EngineConfig) -> None:
         self.config = config
-        self.lr = torch.full((problems,), config.learning_rate, dtype=torch.float64, device=device)
-        self.best = torch.full((problems,), float("inf"), dtype=torch.float64, device=device)
-        self.bad_steps = torch.zeros(problems, dtype=torch.long, device=device)
-        self.stopped = torch.zeros(problems, dtype=torch.bool, device=device)
+        self.lr = [config.learning_rate] * problems
+        self.best = [math.inf] * problems
+        self.bad_steps = [0] * problems
+        self.stopped = [False] * problems
 
-    def step(self, rows: torch.Tensor, loss: torch.Tensor) -> None:
-        loss = loss.double()
-        better = loss < self.best[rows] * (1 - PLATEAU_THRESHOLD)
-        self.best[rows] = torch.where(better, loss, self.best[rows])
-        bad = torch.where(better, 0, self.bad_steps[rows] + 1)
-        reduce = bad > self.config.plateau_patience
-        lr = self.lr[rows]
-        reduced = torch.clamp_min(lr * self.config.plateau_factor, self.config.min_learning_rate)
-        lr = torch.where(reduce & (lr - reduced > PLATEAU_EPS), reduced, lr)
-        self.lr[rows] = lr
-        self.bad_steps[rows] = torch.where(reduce, 0, bad)
-        self.stopped[rows] = lr < self.config.stop_learning_rate
+    def step(self, rows: list[int], losses: list[float]) -> None:
+        config = self.config
+        for row, loss in zip(rows, losses, strict=True):
+            if loss < self.best[row] * (1 - PLATEAU_THRESHOLD):
+                self.best[row], self.bad_steps[row] = loss, 0
+            else:
+                self.bad_steps[row] += 1
+            if self.bad_steps[row] > config.plateau_patience:
+                reduced = max(self.lr[row] * config.plateau_factor, config.min_learning_rate)
+                if self.lr[row] - reduced > PLATEAU_EPS:
+                    self.lr[row] = reduced
+                self.bad_steps[row] = 0
+            self.stopped[row] = self.lr[row] < config.stop_learning_rate
