@@ -37,7 +37,6 @@ from pathlib import Path
 
 import numpy as np
 
-from plas.baselines.common import points_to_working
 from plas.baselines.feature_nn import feature_space, nearest_in_space
 from plas.baselines.multilevel import (
     MultilevelConfig,
@@ -493,9 +492,8 @@ def load_moorea(
     for name, points in sorted(points_by_image(table).items())[:limit]:
         image = read_image(folder / "images" / name)
         shape = working_shape(*image.shape[:2], max_side)
-        rows, cols = points_to_working(points, image.shape[:2], shape)
         result.append(
-            PointImage(name, resize_image(image, shape), Points(rows, cols, points.classes))
+            PointImage(name, resize_image(image, shape), points.resized(image.shape[:2], shape))
         )
     return result, len(labelset)
 

@@ -18,7 +18,7 @@ import fsspec
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
-from plas.labels.sources import Source, describe, read_bytes
+from plas.sources import Source, describe, read_bytes
 
 # What counts as an image (or mask) file everywhere: folders, archives, the CLI. Lower case.
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")

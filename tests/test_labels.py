@@ -7,11 +7,15 @@ import pandas as pd
 import pytest
 from PIL import Image
 
-from plas.labels.coralnet import points_by_image, read_coralnet_points, write_coralnet_points
+from plas.labels.coralnet import (
+    points_by_image,
+    read_coralnet_points,
+    read_point_csv,
+    write_coralnet_points,
+)
 from plas.labels.labelset import LabelSet, read_labelset
 from plas.labels.masks import read_colour_mask, read_index_mask, sample_points
 from plas.labels.mlc import read_mlc_points
-from plas.labels.plain import read_plain_points
 from plas.labels.points import Points
 from plas.quarantine import Rejection
 from plas.report.overlay import colour_mask, palette_for
@@ -164,7 +168,7 @@ def test_mlc_and_plain_readers(tmp_path):
     assert [r.row for r in rejected] == [4]
     plain = tmp_path / "plain.csv"
     plain.write_text("image,row,column,label,date\nq.png,5,6,CCA,2020-01-02\n")
-    df, rejected = read_plain_points(plain, labelset)
+    df, rejected = read_point_csv(plain, labelset)
     assert not rejected and df.iloc[0]["date"] == "2020-01-02" and df.iloc[0]["annotator"] is None
 
 

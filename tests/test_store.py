@@ -15,8 +15,9 @@ from PIL import Image
 
 from plas.config import PropagationConfig
 from plas.labels.labelset import LabelSet
+from plas.report.export import export_masks
 from plas.store import parquet
-from plas.store.masks import MaskStore, export_masks
+from plas.store.masks import MaskStore
 from plas.version import code_version
 
 LABELS = LabelSet.from_codes(["Sand", "Porit", "CCA"])

@@ -7,7 +7,7 @@ from skimage.transform import resize
 
 from plas.engine.result import PropagationResult
 from plas.labels import IGNORE
-from plas.labels.points import Points
+from plas.labels.points import Points, nearest_index
 
 
 def majority_labels(
@@ -38,21 +38,6 @@ def working_shape(height: int, width: int, max_side: int | None) -> tuple[int, i
         return height, width
     scale = max_side / longest
     return max(1, round(height * scale)), max(1, round(width * scale))
-
-
-def nearest_index(full: int, working: int) -> np.ndarray:
-    """For each full-resolution coordinate, the working-resolution coordinate whose pixel
-    centre it falls in: int64 [full]. Used to map points down and labels back up."""
-    return np.minimum(((np.arange(full) + 0.5) * working / full).astype(np.int64), working - 1)
-
-
-def points_to_working(
-    points: Points, full_shape: tuple[int, int], shape: tuple[int, int]
-) -> tuple[np.ndarray, np.ndarray]:
-    """Point rows and columns on the working grid (int64 [P] each)."""
-    rows = nearest_index(full_shape[0], shape[0])[points.rows]
-    cols = nearest_index(full_shape[1], shape[1])[points.cols]
-    return rows, cols
 
 
 def resample_nearest(labels: np.ndarray, full_shape: tuple[int, int]) -> np.ndarray:

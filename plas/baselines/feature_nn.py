@@ -20,7 +20,6 @@ import torch
 from plas.baselines.common import (
     baseline_result,
     check_inputs,
-    points_to_working,
     resample_nearest,
     resize_image,
     working_shape,
@@ -107,7 +106,8 @@ def nearest_in_space(
         )
     shape = tuple(space.shape[1:])
     with torch.no_grad():
-        rows, cols = points_to_working(points, full_shape, shape)
+        on_grid = points.resized(full_shape, shape)
+        rows, cols = on_grid.rows, on_grid.cols
         at = {"device": space.device}
         anchors = space[:, torch.as_tensor(rows, **at), torch.as_tensor(cols, **at)].T  # [P, D]
         pixels = space.flatten(1).T  # [h*w, D]

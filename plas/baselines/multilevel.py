@@ -26,7 +26,6 @@ from plas.baselines.common import (
     baseline_result,
     check_inputs,
     majority_labels,
-    points_to_working,
     resample_nearest,
     resize_image,
     working_shape,
@@ -163,7 +162,8 @@ def vote_on_levels(
 ) -> PropagationResult:
     """The labelling half of :func:`multilevel`, on SLIC ``levels`` [L, h, w] already computed:
     they depend on the image and the number of points only, so one set serves many point draws."""
-    rows, cols = points_to_working(points, full_shape, levels.shape[1:])
+    on_grid = points.resized(full_shape, levels.shape[1:])
+    rows, cols = on_grid.rows, on_grid.cols
     labels = level_labels(levels, rows, cols, points.classes.astype(np.int64))  # [L, h, w]
     mask = join_from_finest(labels) if combine == "join" else mode_over_levels(labels)
     agreement = ((labels == mask) & (mask != IGNORE)).sum(axis=0).astype(np.uint8)

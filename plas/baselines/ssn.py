@@ -21,7 +21,6 @@ from plas.baselines.common import (
     baseline_result,
     check_inputs,
     majority_labels,
-    points_to_working,
     resample_nearest,
     resize_image,
     working_shape,
@@ -65,7 +64,8 @@ def ssn_superpixels(
         segments = superpixels.assignment[0].argmax(dim=1).cpu().numpy()  # [N]
         centres = superpixels.centres[0].cpu().numpy()  # [K, D]
     segmented = time.perf_counter()
-    rows, cols = points_to_working(points, full_shape, shape)
+    on_grid = points.resized(full_shape, shape)
+    rows, cols = on_grid.rows, on_grid.cols
     labels = majority_labels(segments[rows * shape[1] + cols], points.classes, grid.num_cells)
     labels = nearest_labelled(labels, centres)
     mask = labels[segments].reshape(shape)

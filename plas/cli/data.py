@@ -79,7 +79,7 @@ def run_ingest(args: argparse.Namespace) -> int:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    from plas.store.masks import export_masks
+    from plas.report.export import export_masks
 
     try:
         catalog = load_catalog(args.catalog)

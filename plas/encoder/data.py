@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from plas.baselines.common import points_to_working
 from plas.cache_keys import stable_hash
 from plas.labels import IGNORE
 from plas.labels.points import Points
@@ -84,8 +83,7 @@ def rescaled(sample: EncoderSample, scale: float) -> EncoderSample:
     image = rescale_image(sample.image, scale)
     if isinstance(sample.labels, Points):
         full, shape = sample.image.shape[:2], scaled_size(*sample.image.shape[:2], scale)
-        rows, cols = points_to_working(sample.labels, full, shape)
-        labels: np.ndarray | Points = Points(rows, cols, sample.labels.classes)
+        labels: np.ndarray | Points = sample.labels.resized(full, shape)
     else:
         labels = rescale_mask(sample.labels, scale)
     return EncoderSample(image, labels, sample.name)

@@ -300,10 +300,8 @@ def scaled_point_index(
     points: Points, size: tuple[int, int], processing: tuple[int, int]
 ) -> np.ndarray:
     """Flat pixel index of every point at the processing size, int64 [P]."""
-    (height, width), (proc_height, proc_width) = size, processing
-    rows = np.minimum((points.rows + 0.5) * proc_height / height, proc_height - 1)
-    cols = np.minimum((points.cols + 0.5) * proc_width / width, proc_width - 1)
-    return rows.astype(np.int64) * proc_width + cols.astype(np.int64)
+    scaled = points.resized(size, processing)
+    return scaled.rows.astype(np.int64) * processing[1] + scaled.cols
 
 
 def pixel_features(

@@ -17,9 +17,9 @@ import pandas as pd
 
 from plas.labels.labelset import LabelSet
 from plas.labels.points import Points
-from plas.labels.sources import Source, describe, read_text
 from plas.labels.table import LabelMap, RawPoint, normalise_header, points_frame
 from plas.quarantine import Rejection
+from plas.sources import Source, describe, read_text
 
 # Accepted spellings (after normalise_header) of each column, first match wins.
 _COLUMNS = {

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Literal
 
 from plas.labels import IGNORE
-from plas.labels.sources import Source, describe, read_text
+from plas.sources import Source, describe, read_text
 
 Colour = tuple[int, int, int]
 

@@ -15,8 +15,8 @@ from plas.images import ImageError, decoder_reason
 from plas.labels import IGNORE
 from plas.labels.labelset import Colour, LabelSet
 from plas.labels.points import Points
-from plas.labels.sources import Source, describe, read_bytes
 from plas.seeds import derive_seed
+from plas.sources import Source, describe, read_bytes
 
 Palette = LabelSet | Sequence[Colour] | Mapping[Colour, int]
 

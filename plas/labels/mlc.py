@@ -9,9 +9,9 @@ from pathlib import PurePosixPath
 import pandas as pd
 
 from plas.labels.labelset import LabelSet
-from plas.labels.sources import Source, describe, read_text
 from plas.labels.table import LabelMap, RawPoint, points_frame
 from plas.quarantine import Rejection
+from plas.sources import Source, describe, read_text
 
 
 def mlc_records(text: str, image: str) -> Iterator[RawPoint]:

@@ -50,3 +50,16 @@ class Points:
         )
 
     __hash__ = None  # type: ignore[assignment]
+
+    def resized(self, size: tuple[int, int], shape: tuple[int, int]) -> Points:
+        """These points of an image of ``size`` (h, w) on the same image resized to ``shape``:
+        each lands on the pixel whose area holds its pixel's centre."""
+        rows = nearest_index(size[0], shape[0])[self.rows]
+        cols = nearest_index(size[1], shape[1])[self.cols]
+        return Points(rows, cols, self.classes)
+
+
+def nearest_index(full: int, working: int) -> np.ndarray:
+    """For each coordinate at size ``full``, the coordinate at size ``working`` whose pixel
+    holds its centre: int64 [full]. The one rule for moving points and labels between sizes."""
+    return np.minimum(((np.arange(full) + 0.5) * working / full).astype(np.int64), working - 1)

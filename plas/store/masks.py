@@ -46,7 +46,7 @@ from zarr.errors import ContainsGroupError
 
 from plas.labels import IGNORE
 from plas.labels.labelset import LabelSet
-from plas.store.parquet import CATALOG_DIR, SCHEMA_VERSION, filesystem
+from plas.store.parquet import CATALOG_DIR, SCHEMA_VERSION, filesystem, read_partitioned
 from plas.version import code_version
 
 LAYOUT_VERSION = "1"
@@ -280,24 +280,9 @@ class MaskStore:
         """``image_id, location, height, width, has_agreement, method, code_version,
         written_at, kind, survey``: the latest write of every mask."""
         fs, base = filesystem(self.index_uri)
-        full = INDEX_SCHEMA.append(pa.field("kind", pa.string())).append(
-            pa.field("survey", pa.string())
+        frame = read_partitioned(
+            fs, base, INDEX_SCHEMA, _INDEX_PARTITIONS, {"kind": kind, "survey": survey}
         )
-        if fs.get_file_info(base).type != pafs.FileType.Directory:
-            return full.empty_table().to_pandas()
-        dataset = ds.dataset(
-            base,
-            schema=full,
-            format="parquet",
-            filesystem=fs,
-            partitioning=ds.partitioning(_INDEX_PARTITIONS, flavor="hive"),
-        )
-        where = None
-        for field, value in (("kind", kind), ("survey", survey)):
-            if value is not None:
-                term = ds.field(field) == value
-                where = term if where is None else where & term
-        frame = dataset.to_table(filter=where).to_pandas()
         frame = frame.sort_values("written_at").drop_duplicates(
             ["kind", "survey", "image_id"], keep="last"
         )
@@ -338,36 +323,3 @@ class MaskStore:
         fs.move(temporary, f"{folder}/compacted-{token}.parquet")
         for path in parts:
             fs.delete_file(path)
-
-
-def export_masks(
-    root: str | Path, survey: str, out_dir: str | Path, *, kind: str = "propagated"
-) -> int:
-    """Write every complete ``kind`` mask of ``survey`` as ``out/index/<stem>.png`` (class
-    indices, 255 = unlabelled: for TagLab, CVAT or scripts) and ``out/colour/<stem>.png`` (the
-    label set's colours: for a person); agreement maps go to ``out/agreement/``.
-    Returns how many were written."""
-    from plas.images import write_png
-    from plas.report.overlay import colour_mask, palette_for
-    from plas.store.parquet import read_images, read_labelset
-
-    store = MaskStore(root)
-    palette = palette_for(read_labelset(root, survey))
-    images = read_images(root, survey)
-    stems = {i: PurePath(n).stem for i, n in zip(images["image_id"], images["name"])}
-    repeated = {s for s in stems.values() if list(stems.values()).count(s) > 1}
-    out = Path(out_dir)
-    written = 0
-    for image_id in store.index(kind=kind, survey=survey)["image_id"]:
-        if not store.has(survey, image_id, kind=kind):
-            continue
-        mask, agreement = store.read(survey, image_id, kind=kind)
-        stem = stems.get(image_id, image_id)
-        if stem in repeated:
-            stem = f"{stem}-{image_id[:12]}"
-        write_png(out / "index" / f"{stem}.png", mask)
-        write_png(out / "colour" / f"{stem}.png", colour_mask(mask, palette))
-        if agreement is not None:
-            write_png(out / "agreement" / f"{stem}.png", agreement)
-        written += 1
-    return written

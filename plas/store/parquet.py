@@ -147,20 +147,38 @@ def write_part(
 
 def read_table(root: str | Path, table: str, survey: str | None = None) -> pd.DataFrame:
     """All parts of ``table`` (optionally one survey) with a ``survey`` column; empty if none."""
-    schema = SCHEMAS[table]
-    full = schema.append(pa.field("survey", pa.string()))
     fs, folder = table_dir(root, table)
-    info = fs.get_file_info(folder)
-    if info.type != pafs.FileType.Directory:
+    partitions = pa.schema([("survey", pa.string())])
+    return read_partitioned(fs, folder, SCHEMAS[table], partitions, {"survey": survey})
+
+
+def read_partitioned(
+    fs: pafs.FileSystem,
+    folder: str,
+    schema: pa.Schema,
+    partitions: pa.Schema,
+    equal: dict[str, str | None],
+) -> pd.DataFrame:
+    """Every part under a hive-partitioned ``folder`` (``schema`` plus the ``partitions``
+    columns), keeping the rows whose columns equal the values in ``equal`` that are not None;
+    an empty frame of those columns if the folder does not exist."""
+    full = schema
+    for partition in partitions:
+        full = full.append(partition)
+    if fs.get_file_info(folder).type != pafs.FileType.Directory:
         return full.empty_table().to_pandas()
     dataset = ds.dataset(
         folder,
         schema=full,
         format="parquet",
         filesystem=fs,
-        partitioning=ds.partitioning(pa.schema([("survey", pa.string())]), flavor="hive"),
+        partitioning=ds.partitioning(partitions, flavor="hive"),
     )
-    where = None if survey is None else ds.field("survey") == survey
+    where = None
+    for column, value in equal.items():
+        if value is not None:
+            term = ds.field(column) == value
+            where = term if where is None else where & term
     return dataset.to_table(filter=where).to_pandas()
 
 
