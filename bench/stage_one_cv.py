@@ -8,12 +8,17 @@ mean mIoU over draws on the other folds at that count, and scored on the held-ou
 table pools every tile's confusion matrix (each from its own fold's choice) per draw and prints
 mean +- std of mIoU over draws. Rows:
 
-- baselines (``nearest``, ``feature-xy-nn``, ``coralseg``, ``fast-multilevel``);
-- ``plas fixed``: today's ensemble (conflict factor 1, similarity rule);
+- baselines (``nearest``, ``random-walker``, ``feature-xy-nn``, ``coralseg``,
+  ``fast-multilevel``);
+- ``plas fixed``: today's ensemble (conflict factor 1, similarity rule), and ``plas <rule>``
+  with each other unlabelled rule;
 - ``plas density (cv)``: the conflict factor chosen per fold from ``--factors``;
 - ``plas density+rule (cv)``: factor and unlabelled rule chosen per fold;
 - ``plas shipped``: the schedule in plas/engine/density.py with the default rule (fitted on all
   folds, so it is not an honest estimate; the cv rows are).
+
+A second table gives the IoU of the ``RAREST`` rarest classes (by pixels over all tiles) per
+row, so that a mean that rises while a rare class is erased shows.
 
 Confusion matrices are cached per (method, count) under ``--cache`` (in a folder named by the
 points drawn), so a rerun (or a run with more methods) computes only what is missing. ``--moorea`` adds the held-out point table on the
@@ -63,12 +68,14 @@ from plas.report.benchmark import downscale_pair
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PHOTO_PREFIX = 10  # tiles of one EilatMixx photo share their first 10 characters
-BASELINES = ("nearest", "feature-xy-nn", "coralseg", "fast-multilevel")
+BASELINES = ("nearest", "random-walker", "feature-xy-nn", "coralseg", "fast-multilevel")
 RULES = {
     "similarity": {"unlabelled_rule": "similarity"},
     "features": {"unlabelled_rule": "features"},
+    "graph": {"unlabelled_rule": "graph"},
     "survey": {"unlabelled_rule": "survey"},
 }
+RAREST = 2  # classes in the rare-class table
 
 
 @dataclass(frozen=True)
@@ -406,6 +413,9 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
     for method in baselines:
         row(method, method)
     row("plas fixed", fixed)
+    for rule in RULES:
+        if rule != "similarity":
+            row(f"plas {rule}", plas_method(1.0, rule))
     choices: dict[str, dict[int, list[str]]] = defaultdict(dict)
     for label, rules in (
         ("plas density (cv)", ["similarity"]),
@@ -441,7 +451,37 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
             f"{label} chose, per fold: "
             + "; ".join(f"{c}: {', '.join(v)}" for c, v in per_count.items())
         )
+    rare_rows = [(method, method) for method in baselines]
+    rare_rows += [("plas fixed", fixed)]
+    rare_rows += [(f"plas {r}", plas_method(1.0, r)) for r in RULES if r != "similarity"]
+    _print_rare_classes(cache, tiles, counts, draws_at, rare_rows)
     _print_partial_encoders(cache, tiles, folds, counts, draws_at, fixed)
+
+
+def _print_rare_classes(cache, tiles, counts, draws_at, rows) -> None:
+    """IoU of the rarest classes (pooled over all tiles, mean over draws) per row and count."""
+    pixels = np.bincount(
+        np.concatenate([t.mask[t.mask != 255].ravel() for t in tiles]).astype(np.int64)
+    )
+    present = np.flatnonzero(pixels)
+    rarest = present[np.argsort(pixels[present])][:RAREST]
+    share = ", ".join(f"class {c} {100 * pixels[c] / pixels.sum():.1f} %" for c in rarest)
+    print(f"IoU of the rarest classes ({share}), mean over draws")
+    print(f"{'method':<28}" + "".join(f"{f'{c} @ {k}':>10}" for k in counts for c in rarest))
+    names = [t.name for t in tiles]
+    for label, method in rows:
+        cells = []
+        for count in counts:
+            table = cache.table(method, count)
+            if not all(f"{n}|{d}" in table for n in names for d in range(draws_at[count])):
+                cells += ["-"] * len(rarest)
+                continue
+            per_draw = [
+                scores(sum(table[f"{n}|{d}"] for n in names)).per_class_iou
+                for d in range(draws_at[count])
+            ]
+            cells += [f"{100 * np.mean([p[int(c)] for p in per_draw]):.1f}" for c in rarest]
+        print(f"{label:<28}" + "".join(f"{cell:>10}" for cell in cells))
 
 
 def _print_partial_encoders(cache, tiles, folds, counts, draws_at, fixed) -> None:

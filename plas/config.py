@@ -71,11 +71,12 @@ class EngineConfig(Strict):
         description="'auto': the members' conflict weights follow the points per image "
         "(plas.engine.density); 'fixed': the weights as configured, at every density",
     )
-    unlabelled_rule: Literal["similarity", "features", "survey"] = Field(
+    unlabelled_rule: Literal["similarity", "features", "graph", "survey"] = Field(
         "similarity",
         description="how a segment without points picks its class: 'similarity', the most "
         "similar labelled segment by the membership kernel on [X, T]; 'features', the nearest "
-        "labelled segment by T alone (the authors' code); 'survey', that kernel's class evidence "
+        "labelled segment by T alone (the authors' code); 'graph', the class a random walk over "
+        "touching, similar segments reaches first; 'survey', that kernel's class evidence "
         "combined with a classifier fitted on every labelled point of the survey",
     )
     survey_weight: float = Field(

@@ -14,6 +14,7 @@ from plas.baselines.multilevel import (
     mode_over_levels,
 )
 from plas.baselines.nearest import nearest_point
+from plas.baselines.random_walker import RandomWalkerConfig, random_walker_labels
 from plas.baselines.registry import METHOD_NAMES, MethodRegistry, check_method_names
 from plas.config import EngineConfig, PropagationConfig
 from plas.labels.masks import sample_points
@@ -137,6 +138,26 @@ def test_nearest_point_majority_on_a_shared_pixel_and_no_points() -> None:
     assert (coralseg(np.zeros((5, 6, 3), np.uint8), Points.empty()).mask == U).all()
 
 
+def test_random_walker_follows_colour_edges_where_the_nearest_point_does_not() -> None:
+    image, truth = blob_scene()
+    points = sample_points(truth, 12, seed=3)
+    walked = random_walker_labels(image, points, RandomWalkerConfig(max_side=None))
+    nearest = nearest_point(image, points)
+    assert walked.mask.shape == truth.shape and walked.mask.dtype == np.uint8
+    assert accuracy(walked.mask, truth) > 0.97
+    assert accuracy(walked.mask, truth) > accuracy(nearest.mask, truth) + 0.05
+    # On a working resolution the mask comes back at full size and still follows the edges.
+    small = random_walker_labels(image, points, RandomWalkerConfig(max_side=64))
+    assert small.mask.shape == truth.shape and accuracy(small.mask, truth) > 0.93
+
+
+def test_random_walker_without_points_or_with_one_class() -> None:
+    image, truth = blob_scene()
+    assert (random_walker_labels(image, Points.empty()).mask == U).all()
+    one_class = Points(np.array([5, 90]), np.array([5, 120]), np.array([2, 2]))
+    assert (random_walker_labels(image, one_class).mask == 2).all()
+
+
 def test_points_outside_the_image_are_refused() -> None:
     points = Points(rows=np.array([9]), cols=np.array([0]), classes=np.array([0]))
     with pytest.raises(ValueError, match="outside"):
@@ -153,7 +174,7 @@ def test_registry_runs_baselines_by_name_and_names_unknown_methods() -> None:
         registry.method("watershed")
     with pytest.raises(ValueError, match="watershed"):
         check_method_names(["nearest", "watershed"])
-    assert {"coralseg", "fast-multilevel", "plas-single", "plas-ensemble"} <= set(METHOD_NAMES)
+    assert {"coralseg", "fast-multilevel", "random-walker", "plas-ensemble"} <= set(METHOD_NAMES)
 
 
 @pytest.fixture(scope="module")

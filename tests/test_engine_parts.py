@@ -347,6 +347,35 @@ def test_features_rule_is_the_nearest_labelled_segment_in_t_alone():
     assert segment_classes(segments, points, classes, source, member, engine).tolist() == [0, 1, 1]
 
 
+def test_graph_rule_does_not_cross_a_boundary_to_reach_a_similar_segment():
+    """Seven stripes: A (class 0, T = 0) | X (T = 1.8) | a ramp of four stripes in steps of about
+    0.5 | B (class 1, T = 3.72). X is nearer A in T and in position, so the similarity and features
+    rules name class 0; but A and X differ sharply while every step from X to B is small, so a
+    walk over touching segments reaches B first: the graph gives X and the ramp class 1. A
+    segment that touches no labelled part keeps the similarity rule's class."""
+    height, width = 6, 70
+    segments = np.repeat(np.arange(7, dtype=np.int32), 10)[None, :].repeat(height, axis=0)
+    values = torch.tensor([0.0, 1.8, 2.28, 2.76, 3.24, 3.72 - 0.24, 3.72])
+    t = values[torch.from_numpy(segments.ravel()).long()][:, None]
+    source = FullResolutionFeatures(t, grid_for(height, width, 100), height, width)
+    points = np.array([2 * width + 3, 3 * width + 66])
+    classes = np.array([0, 1])
+    member = MemberConfig(sigma_xy=0.631, sigma_feature=0.5534)
+    similar = segment_classes(segments, points, classes, source, member, EngineConfig())
+    graph = EngineConfig(unlabelled_rule="graph")
+    walked = segment_classes(segments, points, classes, source, member, graph)
+    assert similar[1] == 0 and walked[1] == 1
+    assert walked.tolist() == [0, 1, 1, 1, 1, 1, 1]
+    # An island with no edge to any labelled segment (a hole inside A) keeps the kernel's class.
+    island = segments.copy()
+    island[2:4, 4:6] = 7
+    t_island = torch.where(torch.from_numpy(island.ravel() == 7)[:, None], 50.0, t)
+    source = FullResolutionFeatures(t_island, grid_for(height, width, 100), height, width)
+    walked = segment_classes(island, points, classes, source, member, graph)
+    kernel = segment_classes(island, points, classes, source, member, EngineConfig())
+    assert walked[7] == kernel[7]
+
+
 def test_survey_rule_names_a_class_no_point_of_the_image_hit():
     """Other images of the survey labelled T = 0.6 as class 2: the middle becomes class 2, which
     no point of this image has; a weightless classifier leaves the kernel's choice (class 0)."""

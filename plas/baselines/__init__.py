@@ -9,6 +9,7 @@ METHOD_NAMES: tuple[str, ...] = (
     "coralseg",
     "fast-multilevel",
     "nearest",
+    "random-walker",
     "feature-nn",
     "feature-xy-nn",
     "ssn",

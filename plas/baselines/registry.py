@@ -15,6 +15,7 @@ import numpy as np
 from plas.baselines import METHOD_NAMES
 from plas.baselines.multilevel import MultilevelConfig, coralseg, fast_multilevel
 from plas.baselines.nearest import nearest_point
+from plas.baselines.random_walker import RandomWalkerConfig, random_walker_labels
 from plas.config import PropagationConfig
 from plas.engine.result import PropagationResult
 from plas.labels.points import Points
@@ -28,6 +29,7 @@ class MethodRegistry:
 
     propagation: PropagationConfig = field(default_factory=PropagationConfig)
     multilevel: MultilevelConfig = field(default_factory=MultilevelConfig)
+    random_walker: RandomWalkerConfig = field(default_factory=RandomWalkerConfig)
     device: str = "cpu"
     batch_size: int | None = None  # None: the engine's default for the device
     encoder: object | None = None
@@ -43,6 +45,10 @@ class MethodRegistry:
             )
         if name == "nearest":
             return self._per_image(nearest_point)
+        if name == "random-walker":
+            return self._per_image(
+                lambda image, points: random_walker_labels(image, points, self.random_walker)
+            )
         if name in ("feature-nn", "feature-xy-nn"):
             from plas.baselines.feature_nn import feature_nearest_neighbour
 

@@ -77,9 +77,10 @@ def _register_propagate(subparsers: argparse._SubParsersAction) -> None:
         help="auto: the conflict weight follows the points per image (default); fixed: never",
     )  # fmt: skip
     parser.add_argument(
-        "--unlabelled-rule", choices=("similarity", "features", "survey"), default="similarity",
-        help="how superpixels without points pick a class; 'survey' first fits a classifier on "
-        "every point of every image given",
+        "--unlabelled-rule", choices=("similarity", "features", "graph", "survey"),
+        default="similarity",
+        help="how superpixels without points pick a class; 'graph' walks over touching, similar "
+        "superpixels; 'survey' first fits a classifier on every point of every image given",
     )  # fmt: skip
     parser.add_argument("--overwrite", action="store_true", help="replace existing masks")
     parser.add_argument(

@@ -7,6 +7,11 @@ takes a class by ``EngineConfig.unlabelled_rule``, or the configured fallback cl
   scores the ensemble ~2 mIoU above ``features``: a segment takes its class from a similar
   segment nearby rather than from a similar one across the image.
 - ``features``: the nearest labelled segment by T alone (Euclidean), as the authors' code does.
+- ``graph``: harmonic label propagation (Zhu, Ghahramani and Lafferty 2003) over the graph of
+  touching segments, each edge weighted by its border length times the kernel's feature term
+  between the two segments' mean T: a segment takes the class a random walk through similar neighbours reaches first,
+  so a strong boundary is not crossed to reach a similar segment beyond it. Parts of the graph
+  that no labelled segment reaches fall back to ``similarity``.
 - ``survey``: the same kernel's weights over the labelled segments, summed per class, combined
   with a classifier fitted on every labelled point of the survey (:mod:`plas.engine.survey`), so
   a segment of a class that no point of its image hit can still be named.
@@ -16,8 +21,11 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from plas.config import EngineConfig, MemberConfig
+from plas.engine.assign import segment_borders
 from plas.engine.features import FullResolutionFeatures
 from plas.engine.survey import SurveyClassifier
 from plas.labels import IGNORE
@@ -116,6 +124,11 @@ def segment_classes(
     if engine.unlabelled_rule == "similarity":
         classes[~labelled] = classes[labelled_ids[distance.argmin(dim=1)].cpu().numpy()]
         return classes
+    if engine.unlabelled_rule == "graph":
+        nearest = classes[labelled_ids[distance.argmin(dim=1)].cpu().numpy()]
+        features = scaled[:, 2:].double().cpu().numpy()  # T / st: position is in the graph
+        classes[~labelled] = _graph_classes(segments, labelled, classes, features, nearest)
+        return classes
     assert survey_classifier is not None, "checked by plas.propagate"
     evidence = _survey_evidence(
         distance,
@@ -126,6 +139,44 @@ def segment_classes(
     )
     classes[~labelled] = evidence.argmax(dim=1).cpu().numpy().astype(np.uint8)
     return classes
+
+
+def _graph_classes(
+    segments: np.ndarray,
+    labelled: np.ndarray,
+    classes: np.ndarray,
+    features: np.ndarray,
+    similarity_classes: np.ndarray,
+) -> np.ndarray:
+    """Class of every unlabelled segment by the harmonic solution on the segment graph: uint8 [U].
+
+    Edge weight between touching segments a, b: border length x exp(-|t_a - t_b|^2 / 2) on
+    their mean features scaled by the member's bandwidth (``features [S, C_T]``, T / st; where
+    they lie is in the graph itself). The unlabelled nodes' class probabilities P
+    solve L_UU P = W_UL Y_L (L the graph Laplacian, Y one-hot classes of the labelled nodes): the
+    chance that a random walk from the segment meets each class first. An unlabelled component
+    with no labelled neighbour anywhere keeps ``similarity_classes`` (the similarity rule's
+    answer for each unlabelled segment, [U]).
+    """
+    count = labelled.size
+    source, target, border = segment_borders(segments)
+    weight = border * np.exp(-0.5 * np.square(features[source] - features[target]).sum(axis=1))
+    keep = weight > 0
+    graph = coo_matrix((weight[keep], (source[keep], target[keep])), shape=(count, count)).tocsr()
+    _, component = connected_components(graph, directed=False)
+    reached = np.zeros(count, bool)
+    reached[np.isin(component, component[labelled])] = True
+    solved = reached & ~labelled
+    result = similarity_classes.copy()
+    if solved.any():
+        dense = graph.toarray()
+        num_classes = int(classes[labelled].max()) + 1
+        one_hot = np.zeros((int(labelled.sum()), num_classes))
+        one_hot[np.arange(one_hot.shape[0]), classes[labelled]] = 1
+        laplacian = np.diag(dense[solved].sum(axis=1)) - dense[np.ix_(solved, solved)]
+        probabilities = np.linalg.solve(laplacian, dense[np.ix_(solved, labelled)] @ one_hot)
+        result[solved[~labelled]] = probabilities.argmax(axis=1)
+    return result.astype(np.uint8)
 
 
 def _survey_evidence(

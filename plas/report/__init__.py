@@ -4,6 +4,7 @@ point suggestions and figures."""
 # The benchmark's defaults (kept here, import-light, for argument parsing).
 DEFAULT_METHODS: tuple[str, ...] = (
     "nearest",
+    "random-walker",
     "coralseg",
     "fast-multilevel",
     "feature-nn",
