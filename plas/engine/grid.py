@@ -32,11 +32,18 @@ class Grid:
     def y_scale(self) -> float:
         return self.rows / self.height
 
+    def row_bands(self, device: torch.device | str = "cpu") -> torch.Tensor:
+        """Cell row of every pixel row, int64 [H]."""
+        return torch.arange(self.height, device=device) * self.rows // self.height
+
+    def col_bands(self, device: torch.device | str = "cpu") -> torch.Tensor:
+        """Cell column of every pixel column, int64 [W]."""
+        return torch.arange(self.width, device=device) * self.cols // self.width
+
     def cell_of_pixels(self, device: torch.device | str = "cpu") -> torch.Tensor:
         """Row-major cell index of every pixel, int64 [H * W]; every cell holds >= 1 pixel."""
-        row_cell = torch.arange(self.height, device=device) * self.rows // self.height  # [H]
-        col_cell = torch.arange(self.width, device=device) * self.cols // self.width  # [W]
-        return (row_cell[:, None] * self.cols + col_cell[None, :]).reshape(-1)
+        rows, cols = self.row_bands(device), self.col_bands(device)
+        return (rows[:, None] * self.cols + cols[None, :]).reshape(-1)
 
 
 def grid_for(height: int, width: int, num_superpixels: int) -> Grid:

@@ -121,11 +121,12 @@ def segment_classes(
         dim=1,
     )  # [S, 2 + C_T]: -|a - b|^2 / 2 here is the membership kernel's exponent
     distance = torch.cdist(scaled[unlabelled_ids], scaled[labelled_ids])  # [U, L]
+    if engine.unlabelled_rule in ("similarity", "graph"):
+        nearest = classes[labelled_ids[distance.argmin(dim=1)].cpu().numpy()]
     if engine.unlabelled_rule == "similarity":
-        classes[~labelled] = classes[labelled_ids[distance.argmin(dim=1)].cpu().numpy()]
+        classes[~labelled] = nearest
         return classes
     if engine.unlabelled_rule == "graph":
-        nearest = classes[labelled_ids[distance.argmin(dim=1)].cpu().numpy()]
         features = scaled[:, 2:].double().cpu().numpy()  # T / st: position is in the graph
         classes[~labelled] = _graph_classes(segments, labelled, classes, features, nearest)
         return classes
@@ -164,9 +165,7 @@ def _graph_classes(
     keep = weight > 0
     graph = coo_matrix((weight[keep], (source[keep], target[keep])), shape=(count, count)).tocsr()
     _, component = connected_components(graph, directed=False)
-    reached = np.zeros(count, bool)
-    reached[np.isin(component, component[labelled])] = True
-    solved = reached & ~labelled
+    solved = np.isin(component, component[labelled]) & ~labelled
     result = similarity_classes.copy()
     if solved.any():
         dense = graph.toarray()

@@ -67,12 +67,11 @@ def initial_centres(xy: torch.Tensor, features: torch.Tensor, grid: Grid) -> tor
     ``features [B, N, C_T]``.
 
     The cells are a product of row bands and column bands, so the sums run over rows, then
-    columns: each step adds whole contiguous slabs (a per-pixel scatter took 20x longer).
+    columns: each step adds whole contiguous slabs (a per-pixel scatter took twice as long).
     """
     batch = features.shape[0]
     device = features.device
-    row_band = torch.arange(grid.height, device=device) * grid.rows // grid.height  # [H]
-    col_band = torch.arange(grid.width, device=device) * grid.cols // grid.width  # [W]
+    row_band, col_band = grid.row_bands(device), grid.col_bands(device)  # [H], [W]
     count = torch.outer(
         torch.bincount(row_band, minlength=grid.rows), torch.bincount(col_band, minlength=grid.cols)
     ).view(grid.num_cells, 1)
@@ -207,8 +206,8 @@ def loss_and_gradient(
     gradient[..., :2] += mu_xy.mul_(2 * (inv_xy - inv_t) / inv_t)
     gradient.div_(norm)
 
-    _, mu_points = point_scratch.views(problems)
-    _memberships(point_rows, centres, inv_xy, inv_t, *point_scratch.views(problems))
+    point_distance, mu_points = point_scratch.views(problems)
+    _memberships(point_rows, centres, inv_xy, inv_t, point_distance, mu_points)
     pairs = counts.to(mu_points.dtype).square().clamp_min(1)[:, None, None]
     conflict_pull = conflicts @ mu_points / pairs  # [A, Q, K]
     conflict = (conflict_pull * mu_points).sum(dim=(1, 2))
@@ -296,8 +295,8 @@ def optimise_centres(
         losses = loss.tolist()  # the bookkeeping of a few numbers runs in Python
         improved = [i for i, row in enumerate(active) if losses[i] < best_loss[row]]
         if improved:
-            index = torch.tensor(improved, device=device)
-            best[torch.tensor(active, device=device)[index]] = live[index]
+            rows_improved = torch.tensor([active[i] for i in improved], device=device)
+            best[rows_improved] = live[torch.tensor(improved, device=device)]
         lr = torch.tensor([plateau.lr[row] for row in active], dtype=torch.float64)
         centres[which] = adam.step(which, live, gradient, lr.to(device), step)
         for row, value in zip(active, losses, strict=True):
