@@ -51,7 +51,7 @@ def predict_task(
     report = predict(catalog.storage.root, survey, model_path, device=catalog.training.device)
     if report.rejections:  # unreadable images: recorded, not retried
         append_quarantine(catalog.storage.root, survey, report.rejections)
-    MaskStore(catalog.storage.root).consolidate()
+    MaskStore(catalog.storage.root).compact_index()
     return {
         "survey": survey,
         "written": report.written,

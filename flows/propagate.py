@@ -196,7 +196,7 @@ def propagate_survey(params: PropagateParams) -> PropagationSummary:
                 outcomes.extend(result)
             update_progress_artifact(progress, 100.0 * done / len(shards))
     quarantine_outcomes(catalog.storage.root, params.survey, outcomes)
-    MaskStore(catalog.storage.root).consolidate()
+    MaskStore(catalog.storage.root).compact_index()
     summary = _summarise(
         params.survey, jobs, shards, outcomes, cache_hits, images_from_cache, started
     )

@@ -226,7 +226,7 @@ def ingest_survey(catalog: Catalog, survey_id: str) -> IngestReport:
         parquet.write_part(root, "images", survey.id, _images_frame(survey, new_images))
     report.images_added = len(new_images)
     if report.masks_added:
-        MaskStore(root).consolidate()
+        MaskStore(root).compact_index()
     report.rejections = rejections
     report.rejected = len(rejections)
     report.newly_quarantined = parquet.append_quarantine(root, survey.id, rejections)
@@ -560,6 +560,6 @@ def import_masks(
         store.write(survey.id, target.image_id, mask, None, _mask_attrs(masks, labelset), kind=kind)
         stored += 1
     if stored:
-        store.consolidate()
+        store.compact_index()
     parquet.append_quarantine(root, survey.id, rejections)
     return stored, rejections

@@ -103,7 +103,7 @@ def test_many_worker_processes_write_at_once(tmp_path):
         pids = set(client.run(lambda: __import__("os").getpid()).values())
     assert len(set(locations)) == 24 and len(pids) == 2
     store = MaskStore(root)
-    store.consolidate()
+    store.compact_index()
     for seed in seeds:
         expected_mask, expected_agreement = random_mask(
             seed, (40 + seed % 5 * 7, 60 + seed % 3 * 11)
@@ -116,10 +116,28 @@ def test_many_worker_processes_write_at_once(tmp_path):
         (tmp_path / "catalog" / "mask_index" / "kind=propagated" / "survey=reef").iterdir()
     )
     assert len(files) == 1  # compacted
-    consolidated = json.loads((tmp_path / "masks.zarr" / "zarr.json").read_text())
-    assert "consolidated_metadata" in consolidated
-    reopened = zarr.open_consolidated(str(tmp_path / "masks.zarr"), mode="r")
+    root_metadata = json.loads((tmp_path / "masks.zarr" / "zarr.json").read_text())
+    assert "consolidated_metadata" not in root_metadata  # every writer would parse it
+    reopened = zarr.open_group(str(tmp_path / "masks.zarr"), mode="r", use_consolidated=False)
     assert reopened[f"propagated/reef/{image_id(3)}/mask"].shape == (61, 60)
+
+
+def test_prepare_drops_consolidated_metadata_an_older_version_left(tmp_path):
+    """Stores written before the consolidated metadata was dropped carry it in the root's
+    zarr.json, where it made every write parse the whole store's metadata."""
+    import warnings
+
+    store = MaskStore(tmp_path)
+    mask, agreement = random_mask(0, (20, 30))
+    store.write("reef", image_id(0), mask, agreement)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        zarr.consolidate_metadata(store.zarr_uri)
+    root_json = tmp_path / "masks.zarr" / "zarr.json"
+    assert "consolidated_metadata" in json.loads(root_json.read_text())
+    MaskStore(tmp_path).prepare("reef", None)
+    assert "consolidated_metadata" not in json.loads(root_json.read_text())
+    assert np.array_equal(MaskStore(tmp_path).read("reef", image_id(0))[0], mask)
 
 
 def test_export_and_import_round_trip(tmp_path, suim_dir):

@@ -125,7 +125,7 @@ def run_predict(args: argparse.Namespace) -> int:
         for rejection in report.rejections:
             print(f"  refused {rejection}")
         failed += len(report.rejections)
-    MaskStore(catalog.storage.root).consolidate()
+    MaskStore(catalog.storage.root).compact_index()
     return 1 if failed else 0
 
 

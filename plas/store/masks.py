@@ -20,8 +20,14 @@ image group ``complete: false``, writes both arrays, and only then sets ``comple
 attribute file is replaced atomically); readers refuse groups that are not complete.
 
 Beside the Zarr store, a Parquet index (``<root>/catalog/mask_index/kind=<kind>/survey=<id>/``,
-one small file per write, compacted by :meth:`MaskStore.consolidate`) maps image id to its
+one small file per write, compacted by :meth:`MaskStore.compact_index`) maps image id to its
 location, so DuckDB/pandas can find masks without listing the store.
+
+The store carries no consolidated Zarr metadata: it would sit in the root's ``zarr.json``, which
+every writer parses when it opens the store, so each write would cost time in proportion to the
+store's size (measured at 1,000 masks: 655 ms a write and 151 ms a lookup, against 39 and 3
+without), and it goes stale at the next write. The Parquet index is the listing; open the store
+in xarray or zarr with ``consolidated=False`` / ``use_consolidated=False``.
 """
 
 from __future__ import annotations
@@ -30,7 +36,6 @@ import datetime as dt
 import json
 import re
 import uuid
-import warnings
 from collections.abc import Mapping
 from pathlib import Path, PurePath
 from typing import Any
@@ -208,7 +213,10 @@ class MaskStore:
     def prepare(self, survey: str, labelset: LabelSet | None, *, kind: str = "propagated") -> None:
         """Create the store and the survey's group once, before many writers start: two
         processes that both find no store and create it race (on S3 one of them fails with
-        ContainsGroupError), while opening an existing store is safe."""
+        ContainsGroupError), while opening an existing store is safe. Rewriting the root's
+        attributes also drops the consolidated metadata that earlier versions left there (see
+        the module docstring)."""
+        self.group.update_attributes({"plas_layout": LAYOUT_VERSION})
         self._ensure_survey_group(
             kind, _check_name("survey", survey), None if labelset is None else _jsonable(labelset)
         )
@@ -288,12 +296,8 @@ class MaskStore:
         )
         return frame.sort_values(["kind", "survey", "image_id"]).reset_index(drop=True)
 
-    def consolidate(self) -> None:
-        """End of a run: consolidate the Zarr metadata (fast opens for xarray and friends) and
-        compact the per-write index files into one file per kind and survey."""
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # consolidated metadata is not yet in the v3 spec
-            zarr.consolidate_metadata(self.zarr_uri)
+    def compact_index(self) -> None:
+        """End of a run: compact the per-write index files into one file per kind and survey."""
         fs, base = filesystem(self.index_uri)
         if fs.get_file_info(base).type != pafs.FileType.Directory:
             return
