@@ -63,7 +63,7 @@ def summary_lines(result: dict) -> list[str]:
     for survey, s in result["propagation"].items():
         lines.append(
             f"  {survey}: {s['images']} images, {s['computed']} masks written, "
-            f"{s['images_from_cache'] + s['already_stored']} unchanged (cache), {s['quarantined']} quarantined"
+            f"{s['already_stored']} unchanged (cache), {s['quarantined']} quarantined"
         )
         score = result["propagation_scores"].get(survey)
         if score:

@@ -1,11 +1,12 @@
 """`propagate_survey`: dense masks for every image of a survey, on Dask, cached per shard.
 
-Granularity: one Prefect task per shard of ``compute.batch_size`` images, and one Dask task per
-Prefect task. The shard's cache key is the hash of its images' keys (image content hash, points,
-propagation config, code version) plus the survey and store, so an unchanged rerun is one cache
-hit per shard and no Dask work. Inside a shard that does run, the worker skips images whose
-stored mask already carries the same key, so an interrupted run resumes image by image, and a
-grown archive recomputes only its new images even though the shard boundaries moved.
+The cache is the mask store itself: every mask is stored under its key (image content hash,
+points, propagation config, code version), and the flow first reads the mask index once to find
+the images whose mask is missing or was computed for another key. Only those are sharded, one
+Prefect task per shard of ``compute.batch_size`` images and one Dask task per Prefect task, so
+an unchanged rerun runs no task at all, an interrupted run resumes image by image, and a grown
+archive computes only its new images. A worker checks each image's key again before computing
+it, for runs that overlap.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from prefect.artifacts import (
     create_table_artifact,
     update_progress_artifact,
 )
-from prefect.cache_policies import CacheKeyFnPolicy
+from prefect.cache_policies import NO_CACHE, CacheKeyFnPolicy
 from prefect.futures import as_completed
 from prefect.task_runners import ThreadPoolTaskRunner
 from prefect.tasks import exponential_backoff
@@ -38,6 +39,7 @@ from plas.stage_one import (
     quarantine_outcomes,
     survey_evidence_key,
     survey_jobs,
+    unstored_jobs,
 )
 from plas.store import parquet
 from plas.store.masks import MaskStore
@@ -58,25 +60,18 @@ class PropagationSummary(BaseModel):
     images: int
     points: int
     shards: int
-    shard_cache_hits: int
-    images_from_cache: int
     computed: int
-    already_stored: int
+    already_stored: int  # stored under the same key before this run: nothing to do
     quarantined: int
     no_points: int
     seconds: float
     engine_seconds_per_image: float
 
 
-def _shard_cache_key(context: Any, parameters: dict[str, Any]) -> str:
-    return parameters["shard"].key
-
-
 @task(
     name="propagate-shard",
     task_run_name="propagate-{shard.survey}-{index}",
-    cache_policy=CacheKeyFnPolicy(cache_key_fn=_shard_cache_key),
-    persist_result=True,
+    cache_policy=NO_CACHE,  # the mask store is the cache (see the module docstring)
     retries=3,
     retry_delay_seconds=exponential_backoff(backoff_factor=2),
     retry_jitter_factor=0.5,
@@ -163,14 +158,13 @@ def propagate_survey(params: PropagateParams) -> PropagationSummary:
         )
         classifier = fit(jobs, config, len(labelset))
     MaskStore(catalog.storage.root).prepare(params.survey, labelset)
+    pending = (
+        jobs if params.refresh_cache else unstored_jobs(catalog.storage.root, params.survey, jobs)
+    )
     shards = make_shards(
-        catalog, params.survey, jobs, batch_size, overwrite=params.refresh_cache,
+        catalog, params.survey, pending, batch_size, overwrite=params.refresh_cache,
         survey_classifier=classifier,
     )  # fmt: skip
-    shard_task = propagate_shard_task.with_options(
-        result_storage=runtime.result_storage(catalog.storage.root),
-        refresh_cache=params.refresh_cache,
-    )
     progress = create_progress_artifact(
         0.0,
         key=f"propagation-{_artifact_slug(params.survey)}",
@@ -178,28 +172,25 @@ def propagate_survey(params: PropagateParams) -> PropagationSummary:
     )
     outcomes: list[ImageOutcome] = []
     failures: list[str] = []
-    cache_hits = images_from_cache = 0
     with runtime.dask_client(
         catalog.compute.scheduler_address, catalog.compute.n_workers
     ) as client:
         register_encoder_plugin(client, shards, catalog.compute.device)
         resources = runtime.gpu_resources(client)
-        futures = [shard_task.submit(shard, index, resources) for index, shard in enumerate(shards)]
+        futures = [
+            propagate_shard_task.submit(shard, index, resources)
+            for index, shard in enumerate(shards)
+        ]
         for done, future in enumerate(as_completed(futures), start=1):
             result = future.result(raise_on_failure=False)
             if isinstance(result, BaseException):  # retries exhausted; the other shards go on
                 failures.append(f"{future.task_run_id}: {result!r}")
-            elif future.state.name == "Cached":
-                cache_hits += 1
-                images_from_cache += len(result)
             else:
                 outcomes.extend(result)
             update_progress_artifact(progress, 100.0 * done / len(shards))
     quarantine_outcomes(catalog.storage.root, params.survey, outcomes)
     MaskStore(catalog.storage.root).compact_index()
-    summary = _summarise(
-        params.survey, jobs, shards, outcomes, cache_hits, images_from_cache, started
-    )
+    summary = _summarise(params.survey, jobs, shards, outcomes, started)
     _publish_table(summary)
     logger.info("propagation of %s: %s", params.survey, summary.model_dump())
     if failures:
@@ -222,9 +213,8 @@ def register_encoder_plugin(client: Any, shards: list[Shard], device: str) -> No
     client.register_plugin(EncoderPlugin(shards[0].config.engine, threads, device), name=name)
 
 
-def _summarise(
-    survey, jobs, shards, outcomes, cache_hits, images_from_cache, started
-) -> PropagationSummary:
+def _summarise(survey, jobs, shards, outcomes, started) -> PropagationSummary:
+    """Images not sent to any shard were already stored under their key."""
     counts = Counter(o.status for o in outcomes)
     computed = [o.seconds for o in outcomes if o.status == "computed"]
     return PropagationSummary(
@@ -232,10 +222,8 @@ def _summarise(
         images=len(jobs),
         points=int(sum(len(j.points) for j in jobs)),
         shards=len(shards),
-        shard_cache_hits=cache_hits,
-        images_from_cache=images_from_cache,
         computed=counts["computed"],
-        already_stored=counts["already_stored"],
+        already_stored=len(jobs) - len(outcomes) + counts["already_stored"],
         quarantined=counts["quarantined"],
         no_points=counts["no_points"],
         seconds=time.perf_counter() - started,
@@ -250,7 +238,7 @@ def _publish_table(summary: PropagationSummary) -> None:
         "images": summary.images,
         "points": summary.points,
         "masks written": masks_written,
-        "from cache / already stored": summary.images_from_cache + summary.already_stored,
+        "already stored": summary.already_stored,
         "quarantined": summary.quarantined,
         "s/image (engine)": round(summary.engine_seconds_per_image, 3),
         "s/image (wall)": round(summary.seconds / max(1, masks_written), 3)

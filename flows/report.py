@@ -36,7 +36,7 @@ def publish_run_report(
         s = summary.model_dump() if hasattr(summary, "model_dump") else summary
         lines.append(
             f"| {survey} | {s['images']} | {s['points']} | {s['computed']} | "
-            f"{s['images_from_cache'] + s['already_stored']} | {s['quarantined']} | "
+            f"{s['already_stored']} | {s['quarantined']} | "
             f"{s['engine_seconds_per_image']:.3f} |"
         )
     lines += ["", "## Propagated masks against dense ground truth", ""]

@@ -32,12 +32,6 @@ class Shard:
     overwrite: bool = False  # recompute images even where the store has them under their key
     survey_classifier: SurveyClassifier | None = None  # the 'survey' unlabelled rule's
 
-    @property
-    def key(self) -> str:
-        """Determined by the survey, the store and each image's key (content, points, config,
-        code version); never by the run."""
-        return cache_key("propagate", self.survey, self.store_root, [job.key for job in self.jobs])
-
 
 def plugin_name(engine: EngineConfig) -> str:
     return cache_key("encoder", engine)[:25]

@@ -158,6 +158,17 @@ class SurveyStore:
         MaskStore(self.root).write(self.survey, job.image_id, result.mask, result.agreement, attrs)
 
 
+def unstored_jobs(root: str, survey: str, jobs: Sequence[ImageJob]) -> list[ImageJob]:
+    """The jobs whose mask the store does not hold under the job's key, found with one read of
+    the mask index (not one store lookup per image, which a rerun of a large survey would pay
+    for every image)."""
+    from plas.store.masks import MaskStore
+
+    index = MaskStore(root).index(kind="propagated", survey=survey)
+    stored = dict(zip(index["image_id"], index["cache_key"]))
+    return [job for job in jobs if stored.get(job.image_id) != job.key]
+
+
 def stored_key(root: str, survey: str, image_id: str) -> str | None:
     """The cache key a stored mask was written under, or None if the image has no mask."""
     from plas.store.masks import MaskStore

@@ -86,12 +86,12 @@ def test_edited_engine_code_recomputes_and_unchanged_code_is_all_cache_hits(
         return [json.loads(line) for line in done.stdout.splitlines() if line.startswith("{")]
 
     first, unchanged = runs(2)
-    assert (first["computed"], first["shard_cache_hits"]) == (2, 0)
+    assert (first["computed"], first["already_stored"]) == (2, 0)
     assert (
         unchanged["computed"],
-        unchanged["shard_cache_hits"],
-        unchanged["images_from_cache"],
-    ) == (0, 1, 2)
+        unchanged["shards"],
+        unchanged["already_stored"],
+    ) == (0, 0, 2)
 
     assign = code / "plas" / "engine" / "assign.py"
     assign.write_text(
@@ -99,4 +99,4 @@ def test_edited_engine_code_recomputes_and_unchanged_code_is_all_cache_hits(
     )
     (edited,) = runs(1)
     assert edited["code_version"] != first["code_version"]
-    assert (edited["computed"], edited["shard_cache_hits"], edited["already_stored"]) == (2, 0, 0)
+    assert (edited["computed"], edited["shards"], edited["already_stored"]) == (2, 1, 0)

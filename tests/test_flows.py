@@ -74,21 +74,21 @@ def test_second_run_is_all_cache_hits_and_growth_recomputes_only_new(
     params = PropagateParams(catalog=str(catalog), survey=SURVEY)
 
     first = propagate_survey(params)
-    assert (first.images, first.shards, first.computed, first.shard_cache_hits) == (4, 2, 4, 0)
+    assert (first.images, first.shards, first.computed, first.already_stored) == (4, 2, 4, 0)
     written = stored(catalog)
     assert len(written) == 4
 
     second = propagate_survey(params)
-    assert second.shard_cache_hits == second.shards == 2
-    assert second.images_from_cache == 4 and second.computed == 0
+    assert second.shards == 0  # every mask is stored under its key: no task, no Dask work
+    assert second.already_stored == 4 and second.computed == 0
     assert stored(catalog) == written  # nothing rewritten
 
-    # A grown archive: shard boundaries move, yet only the new image is propagated.
+    # A grown archive: only the new image is sharded and propagated.
     add_images(tmp_path, suim_dir, suim_names(suim_dir)[4:5])
     ingest(catalog)
     grown = propagate_survey(params)
     assert grown.images == 5 and grown.computed == 1
-    assert grown.already_stored + grown.images_from_cache == 4
+    assert grown.already_stored == 4 and grown.shards == 1
     after = stored(catalog)
     assert {k: after[k] for k in written} == written
     assert_one_intact_mask_per_image(catalog)
@@ -172,7 +172,7 @@ def test_interrupted_run_recomputes_only_unfinished_images(
 
     rerun = propagate_survey(PropagateParams(catalog=str(catalog), survey=SURVEY, batch_size=1))
     assert rerun.computed == total - len(finished)
-    assert rerun.already_stored + rerun.images_from_cache == len(finished)
+    assert rerun.already_stored == len(finished)
     after = stored(catalog)
     assert {k: after[k] for k in finished} == finished  # finished masks untouched
     assert_one_intact_mask_per_image(catalog)
@@ -270,7 +270,7 @@ def test_survey_rule_fits_one_classifier_per_survey_and_reruns_are_cache_hits(
     written = stored(catalog)
 
     second = propagate_survey(params)
-    assert second.computed == 0 and second.images_from_cache == 3
+    assert second.computed == 0 and second.already_stored == 3
     assert stored(catalog) == written
 
     add_images(tmp_path, suim_dir, suim_names(suim_dir)[3:4])

@@ -240,3 +240,22 @@ def test_prepared_store_is_only_opened_by_writers(tmp_path):
     }
     assert after == before
     assert all(MaskStore(root).has("reef", image_id(seed)) for seed in range(6))
+
+
+def test_the_index_names_the_key_of_complete_masks_only(tmp_path, monkeypatch):
+    """A run decides what to compute from the index's cache keys, so a rewrite that dies half
+    way must leave the image without a key there, not with the old mask's."""
+    store = MaskStore(tmp_path)
+    mask, agreement = random_mask(1, (20, 30))
+    store.write("reef", image_id(1), mask, agreement, {"cache_key": "key-1"})
+    assert store.index(survey="reef")["cache_key"].tolist() == ["key-1"]
+
+    def dies(*args, **kwargs):
+        raise OSError("disk gone")
+
+    monkeypatch.setattr(zarr.Group, "create_array", dies)
+    with pytest.raises(OSError, match="disk gone"):
+        MaskStore(tmp_path).write("reef", image_id(1), mask, agreement, {"cache_key": "key-1"})
+    monkeypatch.undo()
+    assert MaskStore(tmp_path).index(survey="reef")["cache_key"].isna().all()
+    assert not MaskStore(tmp_path).has("reef", image_id(1))

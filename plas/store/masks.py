@@ -68,6 +68,10 @@ INDEX_SCHEMA = pa.schema(
         pa.field("method", pa.string()),
         pa.field("code_version", pa.string()),
         pa.field("written_at", pa.timestamp("us", tz="UTC"), nullable=False),
+        # What the mask was computed for (image, points, settings, code), so a run finds the
+        # images it must compute from the index alone; null for masks without one, for rows
+        # written before the column existed, and for a rewrite in progress.
+        pa.field("cache_key", pa.string()),
     ],
     metadata={"plas.table": "mask_index", "plas.schema_version": SCHEMA_VERSION},
 )
@@ -180,6 +184,12 @@ class MaskStore:
         self._ensure_survey_group(kind, survey, user.get("labelset"))
         image_group = self._require_group(location)
         if image_group.attrs.get("complete") is not False:
+            if image_group.attrs.get("complete") is True:
+                # A rewrite: until it completes, the index must not name the old mask's key,
+                # or a run after a crash here would skip an incomplete image.
+                self._write_index_row(
+                    kind, survey, image_id, location, {**meta, "cache_key": None}, written_at
+                )
             image_group.update_attributes({"complete": False})
         arrays = {"mask": (mask, IGNORE)}
         if agreement is not None:
@@ -198,7 +208,7 @@ class MaskStore:
             )
             array[...] = data
         image_group.attrs.put({**meta, "complete": True})
-        self._write_index_row(kind, survey, image_id, location, meta, written_at)
+        self._write_index_row(kind, survey, image_id, location, meta, dt.datetime.now(dt.UTC))
         return location
 
     def _require_group(self, path: str) -> zarr.Group:
@@ -239,6 +249,7 @@ class MaskStore:
                 "method": [str(meta["method"])],
                 "code_version": [code_version()],
                 "written_at": [written_at],
+                "cache_key": [meta.get("cache_key")],
             },
             schema=INDEX_SCHEMA,
         )
@@ -286,7 +297,7 @@ class MaskStore:
 
     def index(self, *, kind: str | None = None, survey: str | None = None) -> pd.DataFrame:
         """``image_id, location, height, width, has_agreement, method, code_version,
-        written_at, kind, survey``: the latest write of every mask."""
+        written_at, cache_key, kind, survey``: the latest write of every mask."""
         fs, base = filesystem(self.index_uri)
         frame = read_partitioned(
             fs, base, INDEX_SCHEMA, _INDEX_PARTITIONS, {"kind": kind, "survey": survey}
