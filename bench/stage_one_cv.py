@@ -88,6 +88,10 @@ class Tile:
     def photo(self) -> str:
         return self.name[:PHOTO_PREFIX]
 
+    def confusion(self, mask: np.ndarray, num_classes: int) -> np.ndarray:
+        """The confusion matrix of a propagated ``mask`` against this tile's dense mask."""
+        return confusion_matrix(mask, self.mask, num_classes)
+
 
 def load_tiles(folder: Path, max_side: int, limit: int | None) -> list[Tile]:
     names = sorted(p.name for p in (folder / "images").iterdir() if p.suffix.lower() == ".png")
@@ -201,7 +205,7 @@ def run_plas(
                             for segments, member in zip(result.segments, members, strict=True)
                         ])  # fmt: skip
                         mask, _ = vote(masks, base.tie_break)
-                        matrix = confusion_matrix(mask, tile.mask, num_classes)
+                        matrix = tile.confusion(mask, num_classes)
                         cache.put(plas_method(factor, rule), count, tile.name, draw, matrix)
             cache.save()
             log(f"plas factor {factor:g} @ {count}: {time.perf_counter() - started:.0f} s")
@@ -266,13 +270,7 @@ def run_baselines(
                         mask = nearest_in_space(space, points, tile.mask.shape).mask
                     else:
                         mask = registry.method(method)([tile.image], [points])[0].mask
-                    cache.put(
-                        method,
-                        count,
-                        tile.name,
-                        draw,
-                        confusion_matrix(mask, tile.mask, num_classes),
-                    )
+                    cache.put(method, count, tile.name, draw, tile.confusion(mask, num_classes))
         cache.save()
         log(f"baselines @ {count}: {time.perf_counter() - started:.0f} s")
 
@@ -337,13 +335,8 @@ def run_trained_encoders(
                             continue
                         points = draw_points(tile, count, draw)
                         mask = propagate(tile.image, points, config, encoder=encoder).mask
-                        cache.put(
-                            method,
-                            count,
-                            tile.name,
-                            draw,
-                            confusion_matrix(mask, tile.mask, num_classes),
-                        )
+                        matrix = tile.confusion(mask, num_classes)
+                        cache.put(method, count, tile.name, draw, matrix)
             cache.save()
 
 

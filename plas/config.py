@@ -7,8 +7,9 @@ catalogue, the CLI and the flows all share one set of defaults.
 
 from __future__ import annotations
 
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -266,3 +267,26 @@ class EncoderTrainConfig(Strict):
     precision: Literal["auto", "fp32", "bf16"] = Field(
         "auto", description="'auto': fp16 AMP on CUDA, fp32 on CPU; 'bf16': bf16 autocast anywhere"
     )
+
+
+def refuse_changed_settings(
+    checkpoint: str | Path,
+    saved: Mapping[str, Any],
+    current: Mapping[str, Any],
+    resumable: Collection[str],
+    other_changes: Sequence[str] = (),
+) -> None:
+    """Raise if a training would resume from ``checkpoint`` under other settings than it was
+    started with (any key of ``current`` outside ``resumable``, or ``other_changes``): a run
+    that silently mixed two configurations would describe neither."""
+    changed = [
+        f"{key}: {saved.get(key)!r} -> {current[key]!r}"
+        for key in sorted(current)
+        if key not in resumable and saved.get(key) != current[key]
+    ]
+    changed += other_changes
+    if changed:
+        raise ValueError(
+            f"{checkpoint}: cannot resume, the settings differ ({'; '.join(changed)}); "
+            "use another output folder or resume=False"
+        )

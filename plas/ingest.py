@@ -438,12 +438,37 @@ def _matched_masks(
         rejections.append(Rejection(masks.path, "", None, f"unreadable mask source ({error})"))
 
 
-def _mask_attrs(masks: MasksSource, labelset: LabelSet) -> dict:
-    return {
+def _store_masks(
+    catalog: Catalog,
+    survey: Survey,
+    masks: MasksSource,
+    original: LabelSet,
+    labelset: LabelSet,
+    targets: Mapping[str, _Target],
+    rejections: list[Rejection],
+    *,
+    kind: str,
+    reject_unmatched: bool,
+) -> Iterator[tuple[_Target, np.ndarray, Member]]:
+    """Write every mask file that matches one of ``targets`` into the mask store as ``kind``
+    (ingested label indices); yield each one once it is stored."""
+    store = MaskStore(catalog.storage.root)
+    attrs = {
         "method": "imported",
         "parameters": {"format": masks.format, "source": masks.path},
         "labelset": labelset,
     }
+    for target, mask, item in _matched_masks(
+        masks,
+        targets,
+        original,
+        index_remap(original, labelset, survey),
+        catalog.ingest.max_member_bytes,
+        rejections,
+        reject_unmatched=reject_unmatched,
+    ):
+        store.write(survey.id, target.image_id, mask, None, attrs, kind=kind)
+        yield target, mask, item
 
 
 def _import_masks(
@@ -458,23 +483,15 @@ def _import_masks(
     """Store the dense masks of new images as ground truth; sample points from them when asked."""
     masks = survey.masks
     assert masks is not None
-    store = MaskStore(catalog.storage.root)
     by_id = {image.image_id: image for image in new_images}
     targets = {_stem(i.name): _Target(i.image_id, i.name, i.height, i.width) for i in new_images}
     sampled: list[pd.DataFrame] = []
-    matched = _matched_masks(
-        masks,
-        targets,
-        original,
-        index_remap(original, labelset, survey),
-        catalog.ingest.max_member_bytes,
-        rejections,
-        reject_unmatched=False,
-    )
+    stored = _store_masks(
+        catalog, survey, masks, original, labelset, targets, rejections,
+        kind="ground_truth", reject_unmatched=False,
+    )  # fmt: skip
     found: set[str] = set()
-    attrs = _mask_attrs(masks, labelset)
-    for target, mask, item in matched:
-        store.write(survey.id, target.image_id, mask, None, attrs, kind="ground_truth")
+    for target, mask, item in stored:
         by_id[target.image_id].mask_uri = item.uri
         found.add(target.image_id)
         report.masks_added += 1
@@ -544,22 +561,22 @@ def import_masks(
         _stem(n): _Target(i, n, int(h), int(w))
         for n, i, h, w in zip(images["name"], images["image_id"], images["height"], images["width"])
     }
-    store = MaskStore(root)
     rejections: list[Rejection] = []
-    matched = _matched_masks(
-        masks,
-        targets,
-        original,
-        index_remap(original, labelset, survey),
-        catalog.ingest.max_member_bytes,
-        rejections,
-        reject_unmatched=True,
+    stored = sum(
+        1
+        for _ in _store_masks(
+            catalog,
+            survey,
+            masks,
+            original,
+            labelset,
+            targets,
+            rejections,
+            kind=kind,
+            reject_unmatched=True,
+        )  # fmt: skip
     )
-    stored = 0
-    for target, mask, _ in matched:
-        store.write(survey.id, target.image_id, mask, None, _mask_attrs(masks, labelset), kind=kind)
-        stored += 1
     if stored:
-        store.compact_index()
+        MaskStore(root).compact_index()
     parquet.append_quarantine(root, survey.id, rejections)
     return stored, rejections

@@ -17,13 +17,7 @@ import time
 import numpy as np
 import torch
 
-from plas.baselines.common import (
-    baseline_result,
-    check_inputs,
-    resample_nearest,
-    resize_image,
-    working_shape,
-)
+from plas.baselines import common
 from plas.config import EngineConfig, MemberConfig
 from plas.engine.features import pixel_features
 from plas.engine.grid import grid_for
@@ -61,7 +55,7 @@ def feature_nearest_neighbour(
 ) -> PropagationResult:
     """Dense mask by nearest point in feature space (plus position when ``position_weight`` >
     0, scaled by ``bandwidths``); ``segments[0]`` = the index of that point."""
-    check_inputs(image, points)
+    common.check_inputs(image, points)
     start = time.perf_counter()
     space = feature_space(
         image, encoder=encoder, config=config, device=device,
@@ -85,9 +79,11 @@ def feature_space(
     """The space the nearest point is looked up in, float32 [D, h, w] at the working size: the
     encoder features / sigma_feature and, when ``position_weight`` > 0, x, y / sigma_xy (weighted).
     It depends on the image only, so one image's space serves any number of point sets."""
-    shape = working_shape(*image.shape[:2], config.max_side)
+    shape = common.working_shape(*image.shape[:2], config.max_side)
     with torch.no_grad():
-        features = pixel_features(resize_image(image, shape), encoder, config, device).float()
+        features = pixel_features(
+            common.resize_image(image, shape), encoder, config, device
+        ).float()
         if position_weight > 0:
             position = _grid_xy(shape, config, features.device) / bandwidths.sigma_xy  # [2, h, w]
             features = torch.cat([features / bandwidths.sigma_feature, position_weight * position])
@@ -101,7 +97,7 @@ def nearest_in_space(
     ``space`` ([D, h, w] from :func:`feature_space`)."""
     if len(points) == 0:
         mask = np.full(full_shape, IGNORE, np.uint8)
-        return baseline_result(
+        return common.baseline_result(
             mask, np.zeros_like(mask), np.full((1, *full_shape), -1, np.int32), {"nearest": 0.0}
         )
     shape = tuple(space.shape[1:])
@@ -112,9 +108,9 @@ def nearest_in_space(
         anchors = space[:, torch.as_tensor(rows, **at), torch.as_tensor(cols, **at)].T  # [P, D]
         pixels = space.flatten(1).T  # [h*w, D]
         nearest = nearest_feature_index(pixels, anchors).reshape(shape).cpu().numpy()  # [h, w]
-    nearest = resample_nearest(nearest, full_shape).astype(np.int32)
+    nearest = common.resample_nearest(nearest, full_shape).astype(np.int32)
     mask = points.classes.astype(np.uint8)[nearest]
-    return baseline_result(
+    return common.baseline_result(
         mask=mask, agreement=np.ones(full_shape, np.uint8), segments=nearest[None], timings={}
     )
 

@@ -22,14 +22,7 @@ from pydantic import Field
 from skimage.color import rgb2lab
 from skimage.segmentation import slic
 
-from plas.baselines.common import (
-    baseline_result,
-    check_inputs,
-    majority_labels,
-    resample_nearest,
-    resize_image,
-    working_shape,
-)
+from plas.baselines import common
 from plas.config import Strict
 from plas.engine.result import PropagationResult
 from plas.labels import IGNORE
@@ -65,8 +58,10 @@ def superpixel_levels(
     image: np.ndarray, counts: tuple[int, ...], config: MultilevelConfig
 ) -> np.ndarray:
     """SLIC segment ids per level on the working grid: int32 [L, h, w], ids from 0 per level."""
-    shape = working_shape(*image.shape[:2], config.max_side)
-    lab = rgb2lab(resize_image(image, shape) / 255.0)  # [h, w, 3], converted once for all levels
+    shape = common.working_shape(*image.shape[:2], config.max_side)
+    lab = rgb2lab(
+        common.resize_image(image, shape) / 255.0
+    )  # [h, w, 3], converted once for all levels
     # slic rescales its input to [0, 1]; dividing the compactness by the same range keeps it in
     # CIELAB units (skimage's default of 10 is calibrated for those).
     compactness = config.compactness / max(float(lab.max() - lab.min()), 1e-6)
@@ -97,7 +92,7 @@ def level_labels(
     offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])  # [L]
     global_ids = levels + offsets[:, None, None]  # [L, h, w]
     segment_of_point = global_ids[:, rows, cols]  # [L, P]
-    labels = majority_labels(
+    labels = common.majority_labels(
         segment_of_point.reshape(-1), np.tile(classes, levels.shape[0]), int(sizes.sum())
     )
     return labels[global_ids]
@@ -144,7 +139,7 @@ def multilevel(
 ) -> PropagationResult:
     """Dense mask from multilevel superpixels; ``agreement`` = levels that voted for the winner,
     ``segments`` = the finest level's superpixel ids."""
-    check_inputs(image, points)
+    common.check_inputs(image, points)
     full_shape = image.shape[:2]
     start = time.perf_counter()
     levels = superpixel_levels(image, level_counts(len(points), config), config)  # [L, h, w]
@@ -167,10 +162,10 @@ def vote_on_levels(
     labels = level_labels(levels, rows, cols, points.classes.astype(np.int64))  # [L, h, w]
     mask = join_from_finest(labels) if combine == "join" else mode_over_levels(labels)
     agreement = ((labels == mask) & (mask != IGNORE)).sum(axis=0).astype(np.uint8)
-    return baseline_result(
-        mask=resample_nearest(mask, full_shape),
-        agreement=resample_nearest(agreement, full_shape),
-        segments=resample_nearest(levels[:1], full_shape),
+    return common.baseline_result(
+        mask=common.resample_nearest(mask, full_shape),
+        agreement=common.resample_nearest(agreement, full_shape),
+        segments=common.resample_nearest(levels[:1], full_shape),
         timings={},
     )
 

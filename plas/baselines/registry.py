@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -52,38 +53,30 @@ class MethodRegistry:
         if name in ("feature-nn", "feature-xy-nn"):
             from plas.baselines.feature_nn import feature_nearest_neighbour
 
-            encoder = self._encoder()
             weight = self.position_weight if name == "feature-xy-nn" else 0.0
-            return self._per_image(
-                lambda image, points: feature_nearest_neighbour(
-                    image,
-                    points,
-                    encoder=encoder,
-                    config=self.propagation.engine,
-                    device=self.device,
-                    position_weight=weight,
-                    bandwidths=self.propagation.single,
-                )
-            )
+            return self._with_encoder(feature_nearest_neighbour, position_weight=weight)
         if name == "ssn":
             from plas.baselines.ssn import ssn_superpixels
 
-            encoder = self._encoder()
-            return self._per_image(
-                lambda image, points: ssn_superpixels(
-                    image,
-                    points,
-                    encoder=encoder,
-                    config=self.propagation.engine,
-                    bandwidths=self.propagation.single,
-                    device=self.device,
-                )
-            )
+            return self._with_encoder(ssn_superpixels)
         if name in ("plas-single", "plas-ensemble"):
             return self._engine(
                 self.propagation.model_copy(update={"ensemble": name == "plas-ensemble"})
             )
         raise ValueError(f"unknown method {name!r}; known methods: {', '.join(METHOD_NAMES)}")
+
+    def _with_encoder(
+        self, function: Callable[..., PropagationResult], **options: Any
+    ) -> BatchMethod:
+        """A per-image method on the engine's features: ``function(image, points, encoder=,
+        config=, bandwidths=, device=, **options)``."""
+        encoder = self._encoder()
+        return self._per_image(
+            lambda image, points: function(
+                image, points, encoder=encoder, config=self.propagation.engine,
+                bandwidths=self.propagation.single, device=self.device, **options,
+            )
+        )  # fmt: skip
 
     def _encoder(self) -> object:
         if self.encoder is None:

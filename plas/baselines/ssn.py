@@ -17,14 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from plas.baselines.common import (
-    baseline_result,
-    check_inputs,
-    majority_labels,
-    resample_nearest,
-    resize_image,
-    working_shape,
-)
+from plas.baselines import common
 from plas.config import EngineConfig, MemberConfig
 from plas.encoder.ssn import soft_superpixels, ssn_features
 from plas.engine.features import inference_encoder
@@ -48,13 +41,13 @@ def ssn_superpixels(
     iterations: int = INFERENCE_ITERATIONS,
 ) -> PropagationResult:
     """Dense mask from hard SSN superpixels; ``segments[0]`` = each pixel's superpixel."""
-    check_inputs(image, points)
+    common.check_inputs(image, points)
     full_shape = image.shape[:2]
-    shape = working_shape(*full_shape, config.max_side)
+    shape = common.working_shape(*full_shape, config.max_side)
     device = torch.device(device)
     start = time.perf_counter()
     grid = grid_for(*shape, config.num_superpixels)
-    tensor = torch.from_numpy(np.array(resize_image(image, shape))).to(device)[
+    tensor = torch.from_numpy(np.array(common.resize_image(image, shape))).to(device)[
         None
     ]  # a writable copy
     with torch.inference_mode():
@@ -66,13 +59,15 @@ def ssn_superpixels(
     segmented = time.perf_counter()
     on_grid = points.resized(full_shape, shape)
     rows, cols = on_grid.rows, on_grid.cols
-    labels = majority_labels(segments[rows * shape[1] + cols], points.classes, grid.num_cells)
+    labels = common.majority_labels(
+        segments[rows * shape[1] + cols], points.classes, grid.num_cells
+    )
     labels = nearest_labelled(labels, centres)
     mask = labels[segments].reshape(shape)
-    return baseline_result(
-        mask=resample_nearest(mask, full_shape),
-        agreement=resample_nearest((mask != IGNORE).astype(np.uint8), full_shape),
-        segments=resample_nearest(segments.reshape(1, *shape).astype(np.int32), full_shape),
+    return common.baseline_result(
+        mask=common.resample_nearest(mask, full_shape),
+        agreement=common.resample_nearest((mask != IGNORE).astype(np.uint8), full_shape),
+        segments=common.resample_nearest(segments.reshape(1, *shape).astype(np.int32), full_shape),
         timings={"superpixels": segmented - start, "vote": time.perf_counter() - segmented},
     )
 

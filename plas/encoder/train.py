@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from plas.cache_keys import cache_key
-from plas.config import EncoderTrainConfig, PropagationConfig
+from plas.config import EncoderTrainConfig, PropagationConfig, refuse_changed_settings
 from plas.encoder.data import (
     CropBatch,
     EncoderSample,
@@ -353,17 +353,13 @@ def _save_checkpoint(
 def _restore(path, config, propagation, data_hash, encoder, optimizer, scaler):
     """Load ``path`` into the encoder, optimiser and scaler; refuse other data or settings."""
     checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    saved, current = checkpoint["parameters"], _parameters(config, propagation)
-    changed = sorted(
-        k for k in current if k not in _RESUMABLE_CHANGES and saved.get(k) != current[k]
+    refuse_changed_settings(
+        path,
+        checkpoint["parameters"],
+        _parameters(config, propagation),
+        _RESUMABLE_CHANGES,
+        ["training data"] if checkpoint["data_hash"] != data_hash else [],
     )
-    if checkpoint["data_hash"] != data_hash:
-        changed.append("data")
-    if changed:
-        raise ValueError(
-            f"{path}: cannot resume, these differ from the checkpoint's: {', '.join(changed)}; "
-            "use another output or resume=False"
-        )
     encoder.load_state_dict(checkpoint["encoder"])
     optimizer.load_state_dict(checkpoint["optimizer"])
     scaler.load_state_dict(checkpoint["scaler"])

@@ -29,7 +29,7 @@ from plas.labels.masks import read_colour_mask, read_index_mask, sample_points
 from plas.labels.points import Points
 from plas.metrics import confusion_matrix, scores
 from plas.quarantine import Rejection
-from plas.report import DEFAULT_METHODS, DEFAULT_POINTS
+from plas.report import DEFAULT_METHODS, DEFAULT_POINTS, output_paths
 from plas.report.figures import GridRow, plot_miou_vs_points, plot_qualitative_grid
 from plas.store.archive import Member, iter_members
 
@@ -171,13 +171,12 @@ def table_markdown(table: pd.DataFrame, labelset: LabelSet) -> str:
 
 def write_benchmark(result: BenchmarkResult, out_dir: str | Path) -> dict[str, Path]:
     """Write table.parquet, table.md, miou_vs_points.png and grid.png into ``out_dir``."""
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {
-        "table_parquet": out / "benchmark.parquet",
-        "table_markdown": out / "benchmark.md",
-        "plot": out / "miou_vs_points.png",
-    }
+    paths = output_paths(
+        out_dir,
+        table_parquet="benchmark.parquet",
+        table_markdown="benchmark.md",
+        plot="miou_vs_points.png",
+    )
     result.table.to_parquet(paths["table_parquet"], index=False)
     paths["table_markdown"].write_text(table_markdown(result.table, result.labelset))
     plot_miou_vs_points(result.table, paths["plot"])
@@ -185,7 +184,7 @@ def write_benchmark(result: BenchmarkResult, out_dir: str | Path) -> dict[str, P
         paths["grid"] = plot_qualitative_grid(
             result.grid_rows,
             result.labelset,
-            out / "grid.png",
+            Path(out_dir) / "grid.png",
             title=f"{result.grid_points} points per image",
         )
     return paths

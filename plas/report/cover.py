@@ -17,6 +17,7 @@ from scipy.stats import norm
 
 from plas.labels.labelset import LabelSet
 from plas.labels.points import Points
+from plas.report import output_paths
 
 PER_IMAGE_COLUMNS = (
     "survey", "image", "class_index", "code", "name", "mask_pixels", "labelled_pixels",
@@ -140,15 +141,14 @@ def write_cover(
     """Parquet (for the pipeline) and CSV (for a spreadsheet) of both tables, plus the plot."""
     from plas.report.figures import plot_cover_by_survey
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {
-        "cover_per_image_parquet": out / "cover_per_image.parquet",
-        "cover_per_image_csv": out / "cover_per_image.csv",
-        "cover_per_survey_parquet": out / "cover_per_survey.parquet",
-        "cover_per_survey_csv": out / "cover_per_survey.csv",
-        "cover_plot": out / "cover_by_survey.png",
-    }
+    paths = output_paths(
+        out_dir,
+        cover_per_image_parquet="cover_per_image.parquet",
+        cover_per_image_csv="cover_per_image.csv",
+        cover_per_survey_parquet="cover_per_survey.parquet",
+        cover_per_survey_csv="cover_per_survey.csv",
+        cover_plot="cover_by_survey.png",
+    )
     per_image.to_parquet(paths["cover_per_image_parquet"], index=False)
     per_image.to_csv(paths["cover_per_image_csv"], index=False, float_format="%.4f")
     per_survey.to_parquet(paths["cover_per_survey_parquet"], index=False)

@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-from plas.config import TrainConfig
+from plas.config import TrainConfig, refuse_changed_settings
 from plas.labels import IGNORE
 from plas.segment.card import build_card, write_card
 from plas.segment.data import CropDataset, EpochSampler, Sample, in_memory
@@ -412,19 +412,14 @@ _RESUMABLE_CHANGES = {
 
 def _restore(path, config, data, model, optimizer, scaler) -> _Progress:
     checkpoint = read_checkpoint(path)
-    saved = checkpoint["config"]
-    current = config.model_dump(mode="json")
-    changed = sorted(
-        k for k in current if k not in _RESUMABLE_CHANGES and saved.get(k) != current[k]
+    classes = checkpoint["num_classes"]
+    refuse_changed_settings(
+        path,
+        checkpoint["config"],
+        config.model_dump(mode="json"),
+        _RESUMABLE_CHANGES,
+        [f"num_classes: {classes} -> {data.num_classes}"] if classes != data.num_classes else [],
     )
-    if changed or checkpoint["num_classes"] != data.num_classes:
-        details = [f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in changed]
-        if checkpoint["num_classes"] != data.num_classes:
-            details.append(f"num_classes: {checkpoint['num_classes']} -> {data.num_classes}")
-        raise ValueError(
-            f"{path}: cannot resume, the settings differ ({'; '.join(details)}); "
-            "use another output folder or resume=False"
-        )
     model.load_state_dict(checkpoint["model"])
     optimizer.load_state_dict(checkpoint["optimizer"])
     scaler.load_state_dict(checkpoint["scaler"])
