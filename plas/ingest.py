@@ -394,7 +394,10 @@ class _Target:
     width: int
 
 
-def _stem(name: str) -> str:
+def mask_stem(name: str) -> str:
+    """The one rule that matches a mask file to its image: the same path inside its source,
+    without the suffix (``site-a/img_001.png`` masks ``site-a/img_001.jpg``, never
+    ``site-b/img_001.jpg``)."""
     return PurePosixPath(name).with_suffix("").as_posix()
 
 
@@ -415,7 +418,7 @@ def _matched_masks(
             if isinstance(item, Rejection):
                 rejections.append(item)
                 continue
-            target = targets.get(_stem(item.name))
+            target = targets.get(mask_stem(item.name))
             if target is None:
                 if reject_unmatched:
                     reason = "no ingested image with this name"
@@ -484,7 +487,9 @@ def _import_masks(
     masks = survey.masks
     assert masks is not None
     by_id = {image.image_id: image for image in new_images}
-    targets = {_stem(i.name): _Target(i.image_id, i.name, i.height, i.width) for i in new_images}
+    targets = {
+        mask_stem(i.name): _Target(i.image_id, i.name, i.height, i.width) for i in new_images
+    }
     sampled: list[pd.DataFrame] = []
     stored = _store_masks(
         catalog, survey, masks, original, labelset, targets, rejections,
@@ -558,7 +563,7 @@ def import_masks(
     original = load_labelset(survey)
     labelset = parquet.read_labelset(root, survey.id)
     targets = {
-        _stem(n): _Target(i, n, int(h), int(w))
+        mask_stem(n): _Target(i, n, int(h), int(w))
         for n, i, h, w in zip(images["name"], images["image_id"], images["height"], images["width"])
     }
     rejections: list[Rejection] = []

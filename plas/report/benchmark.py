@@ -13,19 +13,18 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from plas.baselines.common import resample_nearest, resize_image, working_shape
 from plas.baselines.registry import MethodRegistry, check_method_names
-from plas.catalog import Catalog, Survey, effective_labelset, index_remap, load_labelset
+from plas.catalog import Catalog, effective_labelset, index_remap, load_labelset
 from plas.images import read_image
-from plas.ingest import ensure_demo
-from plas.labels import IGNORE
+from plas.ingest import MASK_SUFFIXES, decode_mask, ensure_demo, mask_stem
 from plas.labels.labelset import LabelSet
-from plas.labels.masks import read_colour_mask, read_index_mask, sample_points
+from plas.labels.masks import sample_points
 from plas.labels.points import Points
 from plas.metrics import confusion_matrix, scores
 from plas.quarantine import Rejection
@@ -220,11 +219,11 @@ def load_benchmark_data(
     remap = index_remap(original, labelset, survey)
     max_bytes = catalog.ingest.max_member_bytes
     mask_of: dict[str, Member] = {}
-    for member in iter_members(survey.masks.path, max_bytes=max_bytes, suffixes=_MASK_SUFFIXES):
+    for member in iter_members(survey.masks.path, max_bytes=max_bytes, suffixes=MASK_SUFFIXES):
         if isinstance(member, Rejection):
             rejected.append(member)
         else:
-            mask_of[PurePosixPath(member.name).stem] = member
+            mask_of[mask_stem(member.name)] = member
     images, masks, names = [], [], []
     suffixes = tuple(s.lower() for s in catalog.ingest.image_extensions)
     for member in iter_members(survey.images, max_bytes=max_bytes, suffixes=suffixes):
@@ -233,7 +232,7 @@ def load_benchmark_data(
         if isinstance(member, Rejection):
             rejected.append(member)
             continue
-        mask_member = mask_of.get(PurePosixPath(member.name).stem)
+        mask_member = mask_of.get(mask_stem(member.name))
         if mask_member is None:
             rejected.append(
                 Rejection(survey.images, member.name, None, "no dense mask with this stem")
@@ -241,7 +240,9 @@ def load_benchmark_data(
             continue
         try:
             image = read_image(member.data, max_pixels=catalog.ingest.max_pixels, name=member.uri)
-            mask = remap[_read_mask(mask_member, survey, original)]
+            mask = decode_mask(
+                mask_member.data, survey.masks, original, remap, name=mask_member.uri
+            )
             if image.shape[:2] != mask.shape:
                 raise ValueError(f"image {image.shape[:2]} and mask {mask.shape} differ in size")
         except ValueError as error:
@@ -257,18 +258,3 @@ def load_benchmark_data(
             f"{survey.masks.path} (masks are matched by file stem)"
         )
     return BenchmarkData(images, masks, names, labelset)
-
-
-_MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff")
-
-
-def _read_mask(member: Member, survey: Survey, labelset: LabelSet) -> np.ndarray:
-    source = survey.masks
-    assert source is not None
-    if source.format == "index_png":
-        mask = read_index_mask(member.data, name=member.uri)
-    else:
-        mask = read_colour_mask(
-            member.data, source.palette or labelset, threshold=source.threshold, name=member.uri
-        )
-    return np.where(mask == source.ignore, IGNORE, mask).astype(np.uint8)
