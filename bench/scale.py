@@ -27,6 +27,7 @@ import tempfile
 import textwrap
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -107,7 +108,7 @@ def peak_rss_mb() -> float:
     return float("nan")
 
 
-def run_pipeline(catalog: Path) -> tuple[float, dict, float]:
+def run_pipeline(catalog: Path) -> tuple[float, Any, float]:
     """(wall seconds, the propagation summary, peak RSS MB) of one `plas run --no-train`."""
     from plas_flows.params import ReprocessParams
     from plas_flows.reprocess import reprocess_archive
@@ -115,7 +116,7 @@ def run_pipeline(catalog: Path) -> tuple[float, dict, float]:
     reset_peak_rss()
     started = time.perf_counter()
     result = reprocess_archive(ReprocessParams(catalog=str(catalog), train=False))
-    return time.perf_counter() - started, result["propagation"][SURVEY], peak_rss_mb()
+    return time.perf_counter() - started, result.propagation[SURVEY], peak_rss_mb()
 
 
 def check_complete(catalog: Path, images: int) -> None:
@@ -214,15 +215,15 @@ def main() -> None:
             wall, summary, rss = run_pipeline(catalog)
             check_complete(catalog, size)
             rerun, again, _ = run_pipeline(catalog)
-            assert again["computed"] == 0, again
+            assert again.computed == 0, again
             grown_wall = grown_computed = None
             if size == sizes[-1]:
                 survey = subset(archive, survey, grown)  # the same folder, 10 % more images
                 grown_wall, bigger, _ = run_pipeline(catalog)
-                grown_computed = bigger["computed"]
+                grown_computed = bigger.computed
                 check_complete(catalog, grown)
-            engine_workers = summary["engine_seconds_per_image"]
-            engine_seconds = engine_workers * summary["computed"]
+            engine_workers = summary.engine_seconds_per_image
+            engine_seconds = engine_workers * summary.computed
             overhead = (wall * args.workers - engine_seconds) / engine_seconds
             rows.append((size, wall, engine_workers, overhead, rss, rerun, grown_wall,
                          grown_computed))  # fmt: skip

@@ -11,9 +11,9 @@ from typing import Any
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.cache_policies import NO_CACHE
-from pydantic import Field
+from pydantic import BaseModel, Field
 
-from plas.catalog import load_catalog
+from plas.catalog import Catalog, load_catalog
 from plas.report import DEFAULT_METHODS, DEFAULT_POINTS
 from plas_flows.params import SurveyParams
 
@@ -28,8 +28,19 @@ class BenchmarkParams(SurveyParams):
     )
 
 
+class BenchmarkSummary(BaseModel):
+    """The benchmark table and where its files were written."""
+
+    rows: list[dict[str, str | int | float | None]] = Field(
+        description="one per method and points per image: method, points_per_image, images, "
+        "seconds_per_image, pa, mpa, miou and iou_<code> per class (None: class absent)"
+    )
+    markdown: str = Field(description="the table as Markdown, scores in %")
+    files: dict[str, str] = Field(description="table_parquet, table_markdown, plot, grid -> path")
+
+
 @task(name="run-benchmark", cache_policy=NO_CACHE)
-def benchmark_task(params: BenchmarkParams) -> dict[str, Any]:
+def benchmark_task(catalog: Catalog, params: BenchmarkParams) -> BenchmarkSummary:
     """Load the survey's images and dense masks, run every method, write the outputs."""
     from plas.report.benchmark import (
         load_benchmark_data,
@@ -39,18 +50,17 @@ def benchmark_task(params: BenchmarkParams) -> dict[str, Any]:
     )
 
     logger = get_run_logger()
-    catalog = load_catalog(params.catalog)
     data = load_benchmark_data(catalog, params.survey, limit=params.limit, max_side=params.max_side)
     result = run_benchmark(
         data, methods=params.methods, points_per_image=params.points, progress=logger.info
     )
     out = params.out or f"{catalog.storage.root}/benchmarks/{params.survey}"
     paths = write_benchmark(result, out)
-    return {
-        "rows": [_jsonable_row(row) for row in result.table.to_dict(orient="records")],
-        "markdown": table_markdown(result.table, result.labelset),
-        "files": {name: str(path) for name, path in paths.items()},
-    }
+    return BenchmarkSummary(
+        rows=[_jsonable_row(row) for row in result.table.to_dict(orient="records")],
+        markdown=table_markdown(result.table, result.labelset),
+        files={name: str(path) for name, path in paths.items()},
+    )
 
 
 def _jsonable_row(row: dict[str, Any]) -> dict[str, Any]:
@@ -62,18 +72,18 @@ def _embedded_png(path: str) -> str:
 
 
 @flow(name="benchmark-methods", log_prints=True)
-def benchmark_methods(params: BenchmarkParams) -> dict[str, Any]:
+def benchmark_methods(params: BenchmarkParams) -> BenchmarkSummary:
     """Compare propagation methods on a survey with dense masks and publish the results."""
-    outcome = benchmark_task(params)
+    outcome = benchmark_task(load_catalog(params.catalog), params)
     key = "benchmark-" + "".join(c if c.isalnum() else "-" for c in params.survey.lower())
-    create_table_artifact(outcome["rows"], key=key, description=f"Benchmark on {params.survey}")
+    create_table_artifact(outcome.rows, key=key, description=f"Benchmark on {params.survey}")
     figures = [
         f"![{name}]({_embedded_png(path)})"
-        for name, path in outcome["files"].items()
+        for name, path in outcome.files.items()
         if path.endswith(".png")
     ]
     create_markdown_artifact(
-        "\n\n".join([f"# Benchmark: {params.survey}", outcome["markdown"], *figures]),
+        "\n\n".join([f"# Benchmark: {params.survey}", outcome.markdown, *figures]),
         key=key + "-report",
         description=f"Benchmark table, mIoU vs points and a qualitative grid for {params.survey}",
     )

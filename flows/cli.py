@@ -9,6 +9,11 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # the plas CLI loads this module for every command: no Prefect import here
+    from plas_flows.evaluate import ScoreSummary
+    from plas_flows.reprocess import ReprocessSummary
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -50,29 +55,27 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _scores(result: dict) -> str:
+def _scores(result: ScoreSummary) -> str:
     return (
-        f"PA {100 * result['pa']:.1f}  mPA {100 * result['mpa']:.1f}  "
-        f"mIoU {100 * result['miou']:.1f}  ({result['ground_truth']}, {result['images']} images)"
+        f"PA {100 * result.pa:.1f}  mPA {100 * result.mpa:.1f}  "
+        f"mIoU {100 * result.miou:.1f}  ({result.ground_truth}, {result.images} images)"
     )
 
 
-def summary_lines(result: dict) -> list[str]:
+def summary_lines(result: ReprocessSummary) -> list[str]:
     """The numbers a person wants at the end of a run: masks, cache hits and metrics."""
-    lines = ["", "PLAS run finished", f"  outputs under {result['storage_root']}"]
-    for survey, s in result["propagation"].items():
+    lines = ["", "PLAS run finished", f"  outputs under {result.storage_root}"]
+    for survey, s in result.propagation.items():
         lines.append(
-            f"  {survey}: {s['images']} images, {s['computed']} masks written, "
-            f"{s['already_stored']} unchanged (cache), {s['quarantined']} quarantined"
+            f"  {survey}: {s.images} images, {s.computed} masks written, "
+            f"{s.already_stored} unchanged (cache), {s.quarantined} quarantined"
         )
-        score = result["propagation_scores"].get(survey)
+        score = result.propagation_scores.get(survey)
         if score:
             lines.append(f"    propagated masks vs dense ground truth: {_scores(score)}")
-    evaluation = result.get("evaluation")
-    if evaluation:
-        lines.append(
-            f"  segmenter {evaluation['checkpoint']} ({evaluation['epochs_completed']} epochs):"
-        )
-        for survey, score in evaluation["evaluations"].items():
-            lines.append(f"    {survey} {score['split']} split: {_scores(score)}")
+    evaluation = result.evaluation
+    if evaluation is not None:
+        lines.append(f"  segmenter {evaluation.checkpoint} ({evaluation.epochs_completed} epochs):")
+        for survey, score in evaluation.evaluations.items():
+            lines.append(f"    {survey} {score.split} split: {_scores(score)}")
     return lines

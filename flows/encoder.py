@@ -13,11 +13,24 @@ from typing import Any
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import CacheKeyFnPolicy
 from prefect.tasks import exponential_backoff
+from pydantic import BaseModel, Field
 
-from plas.catalog import load_catalog
+from plas.catalog import Catalog, load_catalog
+from plas.config import EncoderTrainConfig
 from plas_flows import runtime
 from plas_flows.params import TrainEncoderParams
 from plas_flows.retry import is_transient
+
+
+class EncoderTrainingSummary(BaseModel):
+    """The trained encoder's weights and what the training did."""
+
+    weights: str
+    iterations_completed: int
+    resumed_from_iteration: int = Field(description="0 = started fresh")
+    monitor_loss_before: float = Field(description="loss on fixed monitor crops before training")
+    monitor_loss_after: float
+    cache_key: str
 
 
 def _encoder_cache_key(context: Any, parameters: dict[str, Any]) -> str:
@@ -33,28 +46,24 @@ def _encoder_cache_key(context: Any, parameters: dict[str, Any]) -> str:
     retry_condition_fn=is_transient,
 )
 def train_encoder_task(
-    catalog_path: str, survey_ids: list[str], out: str, config_json: str, cache_key: str
-) -> dict[str, Any]:
+    catalog: Catalog, survey_ids: list[str], out: str, config: EncoderTrainConfig, cache_key: str
+) -> EncoderTrainingSummary:
     """Train (resuming from the checkpoint beside ``out`` when present); the weights and scores."""
-    from plas.config import EncoderTrainConfig
     from plas.encoder.catalog import train_encoder
 
-    config = EncoderTrainConfig.model_validate_json(config_json)
-    result = train_encoder(
-        load_catalog(catalog_path), survey_ids, out, config, progress=get_run_logger().info
+    result = train_encoder(catalog, survey_ids, out, config, progress=get_run_logger().info)
+    return EncoderTrainingSummary(
+        weights=str(result.weights),
+        iterations_completed=result.iterations_completed,
+        resumed_from_iteration=result.resumed_from_iteration,
+        monitor_loss_before=result.monitor_loss_before,
+        monitor_loss_after=result.monitor_loss_after,
+        cache_key=cache_key,
     )
-    return {
-        "weights": str(result.weights),
-        "iterations_completed": result.iterations_completed,
-        "resumed_from_iteration": result.resumed_from_iteration,
-        "monitor_loss_before": result.monitor_loss_before,
-        "monitor_loss_after": result.monitor_loss_after,
-        "cache_key": cache_key,
-    }
 
 
 @flow(name="train-encoder", log_prints=True)
-def train_encoder(params: TrainEncoderParams) -> dict[str, Any]:
+def train_encoder(params: TrainEncoderParams) -> EncoderTrainingSummary:
     """Train the SSN encoder on the dense masks or the points of the catalog's surveys."""
     from plas.encoder.catalog import default_weights_path, encoder_training_key, training_surveys
 
@@ -63,9 +72,9 @@ def train_encoder(params: TrainEncoderParams) -> dict[str, Any]:
     out = params.out or str(default_weights_path(catalog, surveys, params.config))
     storage = runtime.result_storage(catalog.storage.root)
     return train_encoder_task.with_options(result_storage=storage)(
-        params.catalog,
+        catalog,
         surveys,
         out,
-        params.config.model_dump_json(),
+        params.config,
         encoder_training_key(catalog, surveys, params.config),
     )

@@ -6,16 +6,16 @@ run that did not retrain does not re-score.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 from prefect import flow, task
 from prefect.cache_policies import CacheKeyFnPolicy
 from prefect.tasks import exponential_backoff
-from pydantic import Field
+from pydantic import BaseModel, Field
 
 from plas.cache_keys import cache_key
-from plas.catalog import load_catalog
+from plas.catalog import Catalog, load_catalog
+from plas.store.outputs import join
 from plas_flows import runtime
 from plas_flows.params import FlowParams
 from plas_flows.retry import is_transient
@@ -25,10 +25,36 @@ class EvaluateParams(FlowParams):
     model: str = Field(..., description="checkpoint to score (best.pt of a training run)")
 
 
+class ScoreSummary(BaseModel):
+    """Pooled scores (fractions) of masks against one survey's ground truth."""
+
+    ground_truth: str = Field(description="'dense masks' or 'held-out points': not comparable")
+    images: int = Field(description="images scored")
+    labelled_pixels: int = Field(description="ground-truth pixels (or points) scored")
+    pa: float = Field(description="pixel accuracy")
+    mpa: float = Field(description="mean of the per-class pixel accuracies")
+    miou: float = Field(description="mean of the per-class IoUs")
+    per_class_iou: dict[str, float] = Field(description="class name -> IoU")
+
+
+class SurveyEvaluation(ScoreSummary):
+    """A checkpoint's scores on one survey, and the figure and tables written beside it."""
+
+    split: str = Field(description="the split scored: test, or validation without test images")
+    files: dict[str, str] = Field(description="figure, csv, markdown, json -> path")
+
+
+class SegmenterEvaluation(BaseModel):
+    """A checkpoint's scores on each evaluated survey."""
+
+    checkpoint: str
+    evaluations: dict[str, SurveyEvaluation] = Field(description="survey id -> scores")
+
+
 def _evaluation_key(context: Any, parameters: dict[str, Any]) -> str:
     from plas.segment.catalog_data import evaluation_sets
 
-    sets = evaluation_sets(load_catalog(parameters["catalog_path"]))
+    sets = evaluation_sets(parameters["catalog"])
     identity = sorted(
         [
             entry.survey,
@@ -49,17 +75,14 @@ def _evaluation_key(context: Any, parameters: dict[str, Any]) -> str:
     retry_delay_seconds=exponential_backoff(backoff_factor=2),
     retry_condition_fn=is_transient,
 )
-def evaluate_task(
-    catalog_path: str, model_path: str, model_sha256: str
-) -> dict[str, dict[str, Any]]:
+def evaluate_task(catalog: Catalog, model_path: str, model_sha256: str) -> SegmenterEvaluation:
     """Scores per evaluated survey (and figures + per-class tables beside the checkpoint)."""
     from plas.segment.catalog_data import evaluation_sets
     from plas.segment.evaluate import evaluate_segmenter as evaluate
 
-    catalog = load_catalog(catalog_path)
-    results = {}
+    evaluations = {}
     for entry in evaluation_sets(catalog):
-        out = Path(model_path).parent / f"evaluation-{entry.split}" / entry.survey
+        out = join(model_path.rsplit("/", 1)[0], f"evaluation-{entry.split}", entry.survey)
         result = evaluate(
             model_path,
             entry.samples,
@@ -67,19 +90,21 @@ def evaluate_task(
             out_dir=out,
             device=catalog.training.device,
         )
-        results[entry.survey] = {**result.summary(), "split": entry.split, "files": result.files}
-    return results
+        evaluations[entry.survey] = SurveyEvaluation(
+            **result.summary(), split=entry.split, files=result.files
+        )
+    return SegmenterEvaluation(checkpoint=model_path, evaluations=evaluations)
 
 
 @flow(name="evaluate-segmenter", log_prints=True)
-def evaluate_segmenter(params: EvaluateParams) -> dict[str, dict[str, Any]]:
+def evaluate_segmenter(params: EvaluateParams) -> SegmenterEvaluation:
     from plas.segment.card import file_sha256
 
     catalog = load_catalog(params.catalog)
     task_with_storage = evaluate_task.with_options(
         result_storage=runtime.result_storage(catalog.storage.root)
     )
-    return task_with_storage(params.catalog, params.model, file_sha256(Path(params.model)))
+    return task_with_storage(catalog, params.model, file_sha256(params.model))
 
 
 def _score_key(context: Any, parameters: dict[str, Any]) -> str:
@@ -88,7 +113,7 @@ def _score_key(context: Any, parameters: dict[str, Any]) -> str:
     from plas.stage_one import survey_jobs
     from plas.store.masks import MaskStore
 
-    catalog, survey = load_catalog(parameters["catalog_path"]), parameters["survey"]
+    catalog, survey = parameters["catalog"], parameters["survey"]
     truth = MaskStore(catalog.storage.root).index(kind="ground_truth", survey=survey)
     writes = sorted(zip(truth["image_id"], truth["written_at"].astype(str), strict=True))
     jobs = sorted(job.key for job in survey_jobs(catalog, survey))
@@ -101,14 +126,14 @@ def _score_key(context: Any, parameters: dict[str, Any]) -> str:
     cache_policy=CacheKeyFnPolicy(cache_key_fn=_score_key),
     persist_result=True,
 )
-def score_propagation_task(catalog_path: str, survey: str) -> dict[str, Any] | None:
+def score_propagation_task(catalog: Catalog, survey: str) -> ScoreSummary | None:
     """Stage One accuracy: propagated masks against the survey's dense ground truth, pooled;
     None when the survey has no dense masks."""
     from plas.segment.evaluate import evaluation_from_confusion, pooled_confusion
     from plas.store.masks import MaskStore
     from plas.store.parquet import read_images, read_labelset
 
-    root = load_catalog(catalog_path).storage.root
+    root = catalog.storage.root
     store = MaskStore(root)
     ids = [
         i
@@ -120,4 +145,4 @@ def score_propagation_task(catalog_path: str, survey: str) -> dict[str, Any] | N
     pairs = ((store.read(survey, i)[0], store.read(survey, i, kind="ground_truth")[0]) for i in ids)
     names = read_labelset(root, survey).names
     matrix, images = pooled_confusion(pairs, len(names))
-    return evaluation_from_confusion(matrix, images, names, "dense masks").summary()
+    return ScoreSummary(**evaluation_from_confusion(matrix, images, names, "dense masks").summary())

@@ -7,15 +7,30 @@ look at the archive every time to see what grew.
 
 from __future__ import annotations
 
-from typing import Any
-
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 from prefect.tasks import exponential_backoff
+from pydantic import BaseModel, Field
 
-from plas.catalog import load_catalog
+from plas.catalog import Catalog, load_catalog
 from plas_flows.params import SurveyParams
 from plas_flows.retry import is_transient
+
+
+class IngestSummary(BaseModel):
+    """What one survey's ingest did; the rejections themselves are in its quarantine table."""
+
+    survey: str
+    images_added: int
+    images_skipped: int = Field(description="already catalogued (same bytes)")
+    points_added: int
+    points_excluded: int = Field(description="dropped by the survey's label rules")
+    masks_added: int
+    rejected: int
+    newly_quarantined: int
+    seconds: float
+    bytes: int = Field(description="image bytes read")
+    summary: str = Field(description="the report as a person reads it")
 
 
 @task(
@@ -26,21 +41,14 @@ from plas_flows.retry import is_transient
     retry_delay_seconds=exponential_backoff(backoff_factor=2),
     retry_condition_fn=is_transient,
 )
-def ingest_task(catalog_path: str, survey_id: str) -> dict[str, Any]:
+def ingest_task(catalog: Catalog, survey_id: str) -> IngestSummary:
     from plas.ingest import ingest_survey as ingest
 
-    report = ingest(load_catalog(catalog_path), survey_id)
-    return report_dict(report)
-
-
-def report_dict(report: Any) -> dict[str, Any]:
-    """The ingest counts as plain JSON values; the rejections themselves are in quarantine."""
-    values = {k: v for k, v in vars(report).items() if isinstance(v, int | float | str)}
-    values["summary"] = report.summary()
-    return values
+    report = ingest(catalog, survey_id)
+    return IngestSummary.model_validate({**vars(report), "summary": report.summary()})
 
 
 @flow(name="ingest-survey")
-def ingest_survey(params: SurveyParams) -> dict[str, Any]:
+def ingest_survey(params: SurveyParams) -> IngestSummary:
     """Ingest one survey of the catalog (images, points, label set; quarantine for bad items)."""
-    return ingest_task(params.catalog, params.survey)
+    return ingest_task(load_catalog(params.catalog), params.survey)

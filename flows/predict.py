@@ -7,16 +7,15 @@ predicted are skipped, so a retry or a grown survey only predicts what is missin
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 from prefect import flow, task
 from prefect.cache_policies import CacheKeyFnPolicy
 from prefect.tasks import exponential_backoff
-from pydantic import Field
+from pydantic import BaseModel, Field
 
 from plas.cache_keys import cache_key
-from plas.catalog import load_catalog
+from plas.catalog import Catalog, load_catalog
 from plas_flows import runtime
 from plas_flows.params import SurveyParams
 from plas_flows.retry import is_transient
@@ -24,6 +23,16 @@ from plas_flows.retry import is_transient
 
 class PredictParams(SurveyParams):
     model: str = Field(..., description="checkpoint to run (best.pt of a training run)")
+
+
+class PredictionSummary(BaseModel):
+    """What one prediction run over a survey did."""
+
+    survey: str
+    written: int
+    skipped: int = Field(description="already predicted: not run again")
+    rejected: list[str] = Field(description="unreadable images, also put in quarantine")
+    seconds: float
 
 
 def _prediction_key(context: Any, parameters: dict[str, Any]) -> str:
@@ -41,34 +50,31 @@ def _prediction_key(context: Any, parameters: dict[str, Any]) -> str:
     retry_condition_fn=is_transient,
 )
 def predict_task(
-    catalog_path: str, survey: str, model_path: str, model_sha256: str, image_ids: list[str]
-) -> dict[str, Any]:
+    catalog: Catalog, survey: str, model_path: str, model_sha256: str, image_ids: list[str]
+) -> PredictionSummary:
     from plas.segment.predict import predict_survey as predict
     from plas.store.masks import MaskStore
     from plas.store.parquet import append_quarantine
 
-    catalog = load_catalog(catalog_path)
     report = predict(catalog.storage.root, survey, model_path, device=catalog.training.device)
     if report.rejections:  # unreadable images: recorded, not retried
         append_quarantine(catalog.storage.root, survey, report.rejections)
     MaskStore(catalog.storage.root).compact_index()
-    return {
-        "survey": survey,
-        "written": report.written,
-        "skipped": report.skipped,
-        "rejected": [str(r) for r in report.rejections],
-        "seconds": report.seconds,
-    }
+    return PredictionSummary(
+        survey=survey,
+        written=report.written,
+        skipped=report.skipped,
+        rejected=[str(r) for r in report.rejections],
+        seconds=report.seconds,
+    )
 
 
 @flow(name="predict-survey", log_prints=True)
-def predict_survey(params: PredictParams) -> dict[str, Any]:
+def predict_survey(params: PredictParams) -> PredictionSummary:
     from plas.segment.card import file_sha256
     from plas.store.parquet import read_images
 
     catalog = load_catalog(params.catalog)
     image_ids = sorted(read_images(catalog.storage.root, params.survey)["image_id"])
     predict = predict_task.with_options(result_storage=runtime.result_storage(catalog.storage.root))
-    return predict(
-        params.catalog, params.survey, params.model, file_sha256(Path(params.model)), image_ids
-    )
+    return predict(catalog, params.survey, params.model, file_sha256(params.model), image_ids)

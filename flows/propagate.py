@@ -143,9 +143,14 @@ def make_shards(
 )
 def propagate_survey(params: PropagateParams) -> PropagationSummary:
     """Propagate every image of one survey into the Zarr mask store."""
+    return propagate(load_catalog(params.catalog), params)
+
+
+def propagate(catalog: Catalog, params: PropagateParams) -> PropagationSummary:
+    """:func:`propagate_survey` in a flow that has read the catalogue already (``params.catalog``
+    is not read again); the calling flow's task runner needs SHARDS_IN_FLIGHT threads."""
     logger = get_run_logger()
     started = time.perf_counter()
-    catalog = load_catalog(params.catalog)
     jobs = survey_jobs(catalog, params.survey)
     batch_size = params.batch_size or catalog.compute.batch_size
     classifier = None

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import base64
 import io
-from typing import Any
 
 import numpy as np
 from prefect.artifacts import create_markdown_artifact
 
 from plas.catalog import Catalog
+from plas_flows.evaluate import ScoreSummary
+from plas_flows.propagate import PropagationSummary
+from plas_flows.train import TrainEvaluation
 
 OVERLAYS_PER_SURVEY = 2
 OVERLAY_WIDTH = 480
@@ -22,9 +24,9 @@ OVERLAY_WIDTH = 480
 
 def publish_run_report(
     catalog: Catalog,
-    propagated: dict[str, Any],
-    stage_one: dict[str, Any | None],
-    evaluation: dict[str, Any] | None,
+    propagated: dict[str, PropagationSummary],
+    stage_one: dict[str, ScoreSummary | None],
+    evaluation: TrainEvaluation | None,
 ) -> str:
     """Create the run's markdown artifact and return its text."""
     lines = ["# PLAS run report", "", "## Propagation", ""]
@@ -32,12 +34,10 @@ def publish_run_report(
         "| survey | images | points | masks written | from cache / stored | quarantined | s/image |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
-    for survey, summary in propagated.items():
-        s = summary.model_dump() if hasattr(summary, "model_dump") else summary
+    for survey, s in propagated.items():
         lines.append(
-            f"| {survey} | {s['images']} | {s['points']} | {s['computed']} | "
-            f"{s['already_stored']} | {s['quarantined']} | "
-            f"{s['engine_seconds_per_image']:.3f} |"
+            f"| {survey} | {s.images} | {s.points} | {s.computed} | "
+            f"{s.already_stored} | {s.quarantined} | {s.engine_seconds_per_image:.3f} |"
         )
     lines += ["", "## Propagated masks against dense ground truth", ""]
     lines += [_score_line(survey, score) for survey, score in stage_one.items() if score] or [
@@ -55,28 +55,24 @@ def publish_run_report(
     return markdown
 
 
-def _score_line(survey: str, result: dict[str, Any]) -> str:
+def _score_line(survey: str, result: ScoreSummary) -> str:
     line = (
-        f"- **{survey}** ({result['ground_truth']}, {result['images']} images): "
-        f"PA {100 * result['pa']:.2f}, mPA {100 * result['mpa']:.2f}, mIoU {100 * result['miou']:.2f}"
+        f"- **{survey}** ({result.ground_truth}, {result.images} images): "
+        f"PA {100 * result.pa:.2f}, mPA {100 * result.mpa:.2f}, mIoU {100 * result.miou:.2f}"
     )
-    per_class = result.get("per_class_iou", {})
-    if per_class:
+    if result.per_class_iou:
         line += "\n  - per-class IoU: " + ", ".join(
-            f"{k} {100 * v:.1f}" for k, v in per_class.items()
+            f"{k} {100 * v:.1f}" for k, v in result.per_class_iou.items()
         )
     return line
 
 
-def _metrics_lines(evaluation: dict[str, Any] | None) -> list[str]:
-    if not evaluation:
+def _metrics_lines(evaluation: TrainEvaluation | None) -> list[str]:
+    if evaluation is None:
         return ["Not trained in this run."]
-    lines = [
-        _score_line(survey, result) for survey, result in evaluation.get("evaluations", {}).items()
-    ]
-    if evaluation.get("checkpoint"):
-        lines.append(f"- checkpoint: `{evaluation['checkpoint']}`")
-    return lines or ["No evaluation surveys."]
+    lines = [_score_line(survey, result) for survey, result in evaluation.evaluations.items()]
+    lines.append(f"- checkpoint: `{evaluation.checkpoint}`")
+    return lines
 
 
 def _overlay_lines(catalog: Catalog, survey: str) -> list[str]:

@@ -84,3 +84,40 @@ def prefect_api():
 
     with prefect_test_harness(server_startup_timeout=180):
         yield PREFECT_API_URL.value()
+
+
+@pytest.fixture(scope="module")
+def s3_bucket(tmp_path_factory, monkeypatch_module):
+    """A local S3-compatible server (moto's server mode) with one empty bucket; yields
+    ``s3://<bucket>``. The AWS variables point every client (s3fs, boto) at it, and the cache of
+    remote outputs lives in the test's own folder."""
+    pytest.importorskip("s3fs", reason="s3fs is a dev dependency: pip install -e '.[dev]'")
+    from moto.server import ThreadedMotoServer
+
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    for name, value in {
+        "AWS_ENDPOINT_URL": f"http://{host}:{port}",
+        "AWS_ACCESS_KEY_ID": "test",
+        "AWS_SECRET_ACCESS_KEY": "test",
+        "AWS_DEFAULT_REGION": "us-east-1",
+        "PLAS_CACHE_DIR": str(tmp_path_factory.mktemp("plas-cache")),
+    }.items():
+        monkeypatch_module.setenv(name, value)
+    import uuid
+
+    import fsspec
+
+    bucket = f"plas-test-{uuid.uuid4().hex[:12]}"  # moto's buckets outlive a server in-process
+    fsspec.filesystem("s3", skip_instance_cache=True).mkdir(bucket)
+    try:
+        yield f"s3://{bucket}"
+    finally:
+        server.stop()
+
+
+@pytest.fixture(scope="module")
+def monkeypatch_module():
+    with pytest.MonkeyPatch.context() as patch:
+        yield patch

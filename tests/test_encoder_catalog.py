@@ -15,21 +15,19 @@ from plas.config import EncoderTrainConfig
 from plas.encoder.catalog import encoder_images, train_encoder
 from plas.ingest import ingest_catalog
 from plas.labels.masks import read_index_mask
+from support.demo import DEMO_SURVEY
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
-CATALOG = """
+CATALOG = (
+    """
 storage: {{root: {root}}}
-surveys:
-  - id: demo
-    demo: {{n_images: 6, seed: 0}}
-    images: {demo}/images
-    points: {{format: coralnet, path: {demo}/points.csv}}
-    labelset: {{format: coralnet, path: {demo}/labelset.csv}}
-    masks: {{format: index_png, path: {demo}/masks, ignore: 255}}
-dataset:
+surveys:"""
+    + DEMO_SURVEY
+    + """dataset:
   split: {{by: source_photo, fractions: {{train: 0.67, validation: 0.33, test: 0.0}}, seed: 0}}
 """
+)
 QUICK = ["--iterations", "4", "--crop-size", "48", "--batch-size", "2", "--device", "cpu"]
 
 _opened: list[str] = []

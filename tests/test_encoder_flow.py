@@ -64,7 +64,7 @@ def test_second_flow_run_is_a_task_cache_hit(tmp_path: Path) -> None:
     )
     with prefect_test_harness(server_startup_timeout=180):
         first = train_encoder(params)
-        weights = Path(first["weights"])
+        weights = Path(first.weights)
         assert weights.parent == tmp_path / "var" / "models" and weights.is_file()
         stamp = weights.stat().st_mtime_ns
         # Without its card the library would retrain; the task cache must answer first.

@@ -7,7 +7,9 @@ cheap (single member, 10 steps, optimised at 160 px) so the tests measure orches
 
 from __future__ import annotations
 
+import importlib
 import os
+import pkgutil
 import signal
 import subprocess
 import sys
@@ -192,6 +194,60 @@ def test_bad_image_is_quarantined_not_retried(tmp_path, suim_dir, prefect_api, s
     assert not MaskStore(root).has(SURVEY, broken.image_id)
 
 
+def count_catalog_loads(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """Wrap load_catalog in plas.catalog and in every flow module that imports it; the list
+    returned grows by the path of each catalogue read from then on."""
+    import plas.catalog
+    import plas_flows
+
+    real = plas.catalog.load_catalog
+    loads: list[str] = []
+
+    def counted(path: str | Path) -> plas.catalog.Catalog:
+        loads.append(str(path))
+        return real(path)
+
+    flow_modules = [
+        importlib.import_module(f"plas_flows.{m.name}")
+        for m in pkgutil.iter_modules(plas_flows.__path__)
+    ]
+    for module in [plas.catalog, *flow_modules]:
+        if getattr(module, "load_catalog", None) is real:
+            monkeypatch.setattr(module, "load_catalog", counted)
+    return loads
+
+
+def test_each_flow_run_reads_the_catalog_once(
+    tmp_path, suim_dir, prefect_api, scheduler, monkeypatch
+):
+    """The flow reads and validates catalog.yaml once and hands that Catalog to its tasks and
+    stages: a task or stage that re-read it by path would show as a second load."""
+    from plas_flows.cli import summary_lines
+    from plas_flows.ingest import ingest_survey
+    from plas_flows.params import ReprocessParams, SurveyParams
+    from plas_flows.reprocess import reprocess_archive
+
+    catalog = write_catalog(tmp_path, suim_dir, n_images=2)
+    loads = count_catalog_loads(monkeypatch)
+
+    result = reprocess_archive(ReprocessParams(catalog=str(catalog), train=False))
+    assert loads == [str(catalog)]
+    assert result.ingest[SURVEY].images_added == 2
+    propagated, score = result.propagation[SURVEY], result.propagation_scores[SURVEY]
+    assert (propagated.computed, propagated.already_stored) == (2, 0)
+    assert score is not None and (score.ground_truth, score.images) == ("dense masks", 2)
+    assert f"  {SURVEY}: 2 images, 2 masks written, 0 unchanged (cache), 0 quarantined" in (
+        summary_lines(result)
+    )
+
+    loads.clear()
+    assert ingest_survey(SurveyParams(catalog=str(catalog), survey=SURVEY)).images_skipped == 2
+    assert loads == [str(catalog)]
+    loads.clear()
+    assert propagate_survey(PropagateParams(catalog=str(catalog), survey=SURVEY)).computed == 0
+    assert loads == [str(catalog)]
+
+
 def test_cluster_plan_follows_environment(monkeypatch):
     monkeypatch.setenv(runtime.SCHEDULER_ENV, "tcp://10.0.0.5:8786")
     assert runtime.plan_cluster(None, None) == runtime.ClusterPlan(
@@ -240,12 +296,12 @@ def test_benchmark_flow_writes_outputs(tmp_path, suim_dir, prefect_api):
     outcome = benchmark_methods(
         BenchmarkParams(catalog=str(catalog), survey=SURVEY, methods=["nearest"], points=[10, 25])
     )
-    assert [(r["method"], r["points_per_image"]) for r in outcome["rows"]] == [
+    assert [(r["method"], r["points_per_image"]) for r in outcome.rows] == [
         ("nearest", 10),
         ("nearest", 25),
     ]
-    assert all(0 <= r["miou"] <= 1 for r in outcome["rows"])
-    assert all(Path(path).is_file() for path in outcome["files"].values())
+    assert all(0 <= r["miou"] <= 1 for r in outcome.rows)
+    assert all(Path(path).is_file() for path in outcome.files.values())
 
 
 def test_survey_rule_fits_one_classifier_per_survey_and_reruns_are_cache_hits(

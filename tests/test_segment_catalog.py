@@ -17,17 +17,14 @@ from plas.segment.catalog_data import evaluation_sets, image_table, training_dat
 from plas.segment.model import read_checkpoint
 from plas.store.masks import MaskStore
 from plas.store.parquet import read_images, read_points
+from support.demo import DEMO_SURVEY
 
-CATALOG = """
+CATALOG = (
+    """
 storage: {{root: {root}}}
-surveys:
-  - id: demo
-    demo: {{n_images: 6, seed: 0}}
-    images: {demo}/images
-    points: {{format: coralnet, path: {demo}/points.csv}}
-    labelset: {{format: coralnet, path: {demo}/labelset.csv}}
-    masks: {{format: index_png, path: {demo}/masks, ignore: 255}}
-  - id: demo-points
+surveys:"""
+    + DEMO_SURVEY
+    + """  - id: demo-points
     images: {demo}/images
     points: {{format: coralnet, path: {demo}/points.csv}}
     labelset: {{format: coralnet, path: {demo}/labelset.csv}}
@@ -38,6 +35,7 @@ dataset:
 training: {{epochs: 2, batch_size: 2, crop_size: 64, crops_per_image: 2, scale: 0.5,
             tile_size: 128, tile_overlap: 16, device: cpu}}
 """
+)
 
 
 @pytest.fixture(scope="module")

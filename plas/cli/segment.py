@@ -82,13 +82,7 @@ def run_train(args: argparse.Namespace) -> int:
     config = catalog.training.model_copy(update=overrides)
     config = type(config).model_validate(config.model_dump())
     data = training_data(catalog, labels=args.labels)
-    try:
-        out = args.out or model_dir(
-            catalog.storage.root, args.labels, data.description["dataset_hash"]
-        )
-    except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    out = args.out or model_dir(catalog.storage.root, args.labels, data.description["dataset_hash"])
     print(f"training on {len(data.train)} images, validating on {len(data.validation)} -> {out}")
     result = train_segmenter(data, config, out, resume=not args.restart)
     if result.resumed_from_epoch:
@@ -96,7 +90,7 @@ def run_train(args: argparse.Namespace) -> int:
     best = "n/a" if result.best_miou is None else f"{100 * result.best_miou:.2f}"
     print(
         f"{result.epochs_completed} epochs; best validation mIoU {best} at epoch "
-        f"{result.best_epoch}; model {result.best_checkpoint}"
+        f"{result.best_epoch}; model {result.best_uri}"
     )
     return 0
 

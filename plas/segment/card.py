@@ -10,19 +10,16 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from plas.store.outputs import join, local_file
 from plas.version import code_version
 
 SEGMENTER = "DeepLabV3Plus (segmentation-models-pytorch)"
 
 
-def model_dir(root: str, labels: str, dataset_hash: str) -> Path:
-    """Where a model trained on ``labels`` masks of a dataset goes under the storage root.
-
-    Training writes checkpoints with torch, which needs a local folder: a URL root is refused
-    (pass an explicit output folder instead)."""
-    if "://" in root:
-        raise ValueError(f"storage root {root} is not a local folder: give a model folder")
-    return Path(root) / "models" / f"{labels}-{dataset_hash[:12]}"
+def model_dir(root: str, labels: str, dataset_hash: str) -> str:
+    """Where a model trained on ``labels`` masks of a dataset goes under the storage root (a
+    local folder or a URL, see :mod:`plas.store.outputs`)."""
+    return join(root, "models", f"{labels}-{dataset_hash[:12]}")
 
 
 def card_path(checkpoint: Path) -> Path:
@@ -30,9 +27,10 @@ def card_path(checkpoint: Path) -> Path:
     return checkpoint.with_suffix(".card.json")
 
 
-def file_sha256(path: Path) -> str:
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file, local or at a URL (read through the cache of remote outputs)."""
     digest = hashlib.sha256()
-    with open(path, "rb") as handle:
+    with open(local_file(path), "rb") as handle:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()

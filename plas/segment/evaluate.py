@@ -9,7 +9,7 @@ from __future__ import annotations
 import csv
 import json
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -20,6 +20,7 @@ from plas.metrics import Scores, confusion_matrix, scores
 from plas.segment.data import Sample, load_pair
 from plas.segment.model import load_segmenter, resolve_device
 from plas.segment.predict import InferenceSettings, predict_image
+from plas.store.outputs import OutputFolder
 
 GroundTruth = Literal["dense masks", "held-out points"]
 
@@ -123,7 +124,13 @@ def evaluate_segmenter(
     )
     if out_dir is None:
         return result
-    return write_evaluation(result, Path(out_dir))
+    folder = OutputFolder(out_dir)
+    written = write_evaluation(result, folder.local)
+    names = [Path(path).name for path in written.files.values()]
+    folder.publish(names)
+    return replace(
+        written, files={k: folder.uri_of(Path(v).name) for k, v in written.files.items()}
+    )
 
 
 def write_evaluation(result: EvaluationResult, out_dir: Path) -> EvaluationResult:

@@ -17,6 +17,7 @@ import torch
 
 from plas.config import TrainConfig
 from plas.segment.encoders import IMAGENET, Normalisation, encoder_spec
+from plas.store.outputs import local_file
 
 # Inputs are padded to a multiple of this (the encoder's deepest stride), then cropped back.
 INPUT_MULTIPLE = 32
@@ -125,8 +126,9 @@ def _umask() -> int:
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """A training checkpoint written by :func:`plas.segment.train.train_segmenter`."""
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    """A training checkpoint written by :func:`plas.segment.train.train_segmenter`; ``path``
+    may be a URL (read through the local cache of remote outputs)."""
+    checkpoint = torch.load(local_file(path), map_location="cpu", weights_only=True)
     if not isinstance(checkpoint, dict) or "model" not in checkpoint or "config" not in checkpoint:
         raise ValueError(f"{path}: not a plas segmenter checkpoint (no 'model' and 'config')")
     if checkpoint.get("format", 1) == 1:

@@ -34,7 +34,7 @@ from torch.utils.data import DataLoader
 
 from plas.config import TrainConfig, refuse_changed_settings
 from plas.labels import IGNORE
-from plas.segment.card import build_card, write_card
+from plas.segment.card import build_card, card_path, write_card
 from plas.segment.data import CropDataset, EpochSampler, Sample, in_memory
 from plas.segment.evaluate import evaluate_model
 from plas.segment.model import (
@@ -48,6 +48,7 @@ from plas.segment.model import (
     uses_grad_scaler,
 )
 from plas.segment.predict import InferenceSettings
+from plas.store.outputs import OutputFolder, join
 from plas.version import code_version
 
 log = logging.getLogger(__name__)
@@ -104,7 +105,11 @@ class EpochRecord:
 
 @dataclass(frozen=True)
 class TrainResult:
+    """Checkpoints as local files (``out_dir``: the output folder or its local cache) and where
+    they are kept (``location``: the folder's URI)."""
+
     out_dir: Path
+    location: str
     last_checkpoint: Path
     best_checkpoint: Path
     epochs_completed: int
@@ -113,6 +118,14 @@ class TrainResult:
     history: list[EpochRecord]
     stopped_early: bool
     resumed_from_epoch: int  # 0 = started fresh
+
+    @property
+    def best_uri(self) -> str:
+        return join(self.location, BEST)
+
+    @property
+    def last_uri(self) -> str:
+        return join(self.location, LAST)
 
 
 @dataclass
@@ -139,9 +152,15 @@ def train_segmenter(
     """Train (or continue training) until ``config.epochs`` or early stopping; see module doc.
 
     A finished run called again returns at once: that is what makes a retried task cheap.
+    ``out_dir`` may be a URL (``s3://...``): checkpoints are then written to a local cache and
+    copied to it after every epoch, best before last, and a resumed run starts from the
+    bucket's ``last.pt`` (:class:`~plas.store.outputs.OutputFolder`).
     """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    folder = OutputFolder(out_dir)
+    if resume:
+        for name in (BEST, card_path(Path(BEST)).name, LAST, card_path(Path(LAST)).name):
+            folder.fetch(name)
+    out_dir = folder.local
     device = resolve_device(config.device)
     resuming = resume and (out_dir / LAST).is_file()
     # Starting weights are only read for a fresh run; a resumed one takes the checkpoint's.
@@ -160,7 +179,7 @@ def train_segmenter(
         progress.pretrained = pretrained_source(config)
     resumed_from = progress.epoch
     if progress.stopped_early or progress.epoch >= config.epochs:
-        return _result(out_dir, progress, resumed_from)
+        return _result(folder, progress, resumed_from)
 
     dataset = CropDataset(
         data.train,
@@ -210,7 +229,7 @@ def train_segmenter(
             miou=scores.miou if scores else None,
         )
         improved = _update(progress, record, config)
-        _save(out_dir, model, optimizer, scaler, progress, config, data, improved)
+        folder.publish(_save(out_dir, model, optimizer, scaler, progress, config, data, improved))
         log.info(record.log_line(config.epochs))
         if on_epoch_end is not None:
             on_epoch_end(record)
@@ -220,7 +239,7 @@ def train_segmenter(
                 config.early_stopping_patience,
             )
             break
-    return _result(out_dir, progress, resumed_from)
+    return _result(folder, progress, resumed_from)
 
 
 def parameter_groups(model: torch.nn.Module, config: TrainConfig) -> list[dict[str, Any]]:
@@ -329,7 +348,8 @@ def _update(progress: _Progress, record: EpochRecord, config: TrainConfig) -> bo
     return improved
 
 
-def _save(out_dir, model, optimizer, scaler, progress, config, data, improved) -> None:
+def _save(out_dir, model, optimizer, scaler, progress, config, data, improved) -> list[str]:
+    """Write the epoch's checkpoints and cards; returns their names in write order."""
     model_state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     meta = {
         "format": CHECKPOINT_FORMAT,
@@ -356,11 +376,14 @@ def _save(out_dir, model, optimizer, scaler, progress, config, data, improved) -
     }
     # best.pt before last.pt: a kill in between leaves last.pt one epoch behind, and resuming
     # redoes that epoch, so last.pt never names a best epoch that best.pt does not hold.
+    written = []
     if improved:
         atomic_save({**meta, "model": model_state}, out_dir / BEST)
         _write_card(out_dir / BEST, meta, data, progress.history[-1])
+        written += [BEST, card_path(out_dir / BEST).name]
     atomic_save(last, out_dir / LAST)
     _write_card(out_dir / LAST, meta, data, progress.history[-1])
+    return [*written, LAST, card_path(out_dir / LAST).name]
 
 
 def _write_card(checkpoint: Path, meta: dict, data: SegmentationData, record: EpochRecord) -> None:
@@ -437,11 +460,12 @@ def _restore(path, config, data, model, optimizer, scaler) -> _Progress:
     )
 
 
-def _result(out_dir: Path, progress: _Progress, resumed_from: int) -> TrainResult:
+def _result(folder: OutputFolder, progress: _Progress, resumed_from: int) -> TrainResult:
     return TrainResult(
-        out_dir=out_dir,
-        last_checkpoint=out_dir / LAST,
-        best_checkpoint=out_dir / BEST,
+        out_dir=folder.local,
+        location=folder.uri,
+        last_checkpoint=folder.local_path(LAST),
+        best_checkpoint=folder.local_path(BEST),
         epochs_completed=progress.epoch,
         best_epoch=progress.best_epoch,
         best_miou=progress.best_miou,
