@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import base64
 import math
-from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger, task
@@ -15,6 +14,7 @@ from pydantic import BaseModel, Field
 
 from plas.catalog import Catalog, load_catalog
 from plas.report import DEFAULT_METHODS, DEFAULT_POINTS
+from plas.store.outputs import local_file
 from plas_flows.params import SurveyParams
 
 
@@ -59,7 +59,7 @@ def benchmark_task(catalog: Catalog, params: BenchmarkParams) -> BenchmarkSummar
     return BenchmarkSummary(
         rows=[_jsonable_row(row) for row in result.table.to_dict(orient="records")],
         markdown=table_markdown(result.table, result.labelset),
-        files={name: str(path) for name, path in paths.items()},
+        files=paths,
     )
 
 
@@ -68,7 +68,7 @@ def _jsonable_row(row: dict[str, Any]) -> dict[str, Any]:
 
 
 def _embedded_png(path: str) -> str:
-    return "data:image/png;base64," + base64.b64encode(Path(path).read_bytes()).decode()
+    return "data:image/png;base64," + base64.b64encode(local_file(path).read_bytes()).decode()
 
 
 @flow(name="benchmark-methods", log_prints=True)

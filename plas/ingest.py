@@ -185,37 +185,213 @@ class _NewImage:
     mask_uri: str | None = None
 
 
+class _SurveyIngest:
+    """One survey's ingest: what the tables already hold (names, ids and sizes of its images),
+    the label sets, and what this run refused and counted; each step returns what it found."""
+
+    def __init__(self, catalog: Catalog, survey: Survey) -> None:
+        self.catalog, self.survey = catalog, survey
+        self.report = IngestReport(survey=survey.id)
+        self.rejections: list[Rejection] = []
+        self.original = load_labelset(survey)
+        self.labelset = effective_labelset(survey, self.original)
+        existing = parquet.read_images(catalog.storage.root, survey.id)
+        self.names_to_ids: dict[str, str] = dict(zip(existing["name"], existing["image_id"]))
+        self.ids_to_names = {i: n for n, i in self.names_to_ids.items()}
+        self.sizes_by_id: dict[str, tuple[int, int]] = {
+            i: (int(h), int(w))
+            for i, h, w in zip(existing["image_id"], existing["height"], existing["width"])
+        }
+
+    def scan_images(self) -> tuple[list[_NewImage], list[Member]]:
+        """Stream the image source; decode new images on a few threads (Pillow releases the GIL),
+        with a bounded window so memory stays flat however large the archive."""
+        limits = self.catalog.ingest
+        image_suffixes = tuple(s.lower() for s in limits.image_extensions)
+        extra = _point_file_wanted(self.survey)
+        point_files: list[Member] = []
+        new_images: list[_NewImage] = []
+        source = self.survey.images
+        threads = max(1, min(4, os.cpu_count() or 1))
+        pending: deque[tuple[Member, str, Future]] = deque()
+
+        def settle(item: Member, image_id: str, future: Future) -> None:
+            try:
+                height, width = future.result()
+            except ImageError as error:
+                self.rejections.append(Rejection(source, item.name, None, error.reason))
+                del self.names_to_ids[item.name], self.ids_to_names[image_id]
+                return
+            new_images.append(
+                _NewImage(image_id, item.name, item.uri, height, width, len(item.data))
+            )
+            self.sizes_by_id[image_id] = (height, width)
+
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            try:
+                members = iter_members(
+                    source, max_bytes=limits.max_member_bytes, suffixes=image_suffixes + extra
+                )
+                for item in members:
+                    if isinstance(item, Rejection):
+                        self.rejections.append(item)
+                        continue
+                    if extra and item.name.lower().endswith(extra):
+                        point_files.append(item)
+                        continue
+                    self.report.bytes += len(item.data)
+                    image_id = sha256_hex(item.data)
+                    if image_id in self.ids_to_names:
+                        if self.ids_to_names[image_id] == item.name:
+                            self.report.images_skipped += 1
+                        else:
+                            reason = (
+                                f"duplicate image: same bytes as {self.ids_to_names[image_id]!r}"
+                            )
+                            self.rejections.append(Rejection(source, item.name, None, reason))
+                        continue
+                    if item.name in self.names_to_ids:
+                        reason = (
+                            "image name already ingested with different content "
+                            f"(stored id {self.names_to_ids[item.name][:12]}...)"
+                        )
+                        self.rejections.append(Rejection(source, item.name, None, reason))
+                        continue
+                    self.names_to_ids[item.name] = image_id
+                    self.ids_to_names[image_id] = item.name
+                    future = pool.submit(
+                        verify_image, item.data, max_pixels=limits.max_pixels, name=item.name
+                    )
+                    pending.append((item, image_id, future))
+                    while len(pending) > 2 * threads:
+                        settle(*pending.popleft())
+            except OSError as error:
+                reason = (
+                    str(error)
+                    if isinstance(error, ArchiveError)
+                    else f"unreadable source ({error})"
+                )
+                self.rejections.append(
+                    Rejection(source, "", None, reason.removeprefix(f"{source}: "))
+                )
+            while pending:
+                settle(*pending.popleft())
+        return new_images, point_files
+
+    def read_points(self, new_ids: set[str], point_files: list[Member]) -> pd.DataFrame:
+        config = self.survey.points
+        assert config is not None
+        lookup = _image_lookup(self.names_to_ids)
+        image_sizes = {alias: self.sizes_by_id[image_id] for alias, image_id in lookup.items()}
+        mapping = label_map(self.survey)
+        try:
+            if config.format == "mlc":
+                if config.path is not None:
+                    files = [
+                        (m.name, m.data)
+                        for m in iter_members(config.path, suffixes=(".txt",))
+                        if isinstance(m, Member)
+                    ]
+                else:
+                    files = [(m.name, m.data) for m in point_files]
+                frame, rejected = read_mlc_points(
+                    files, self.labelset, label_map=mapping, image_sizes=image_sizes
+                )
+            else:
+                if config.path is not None:
+                    source, name = config.path, config.path
+                else:
+                    found = [
+                        m for m in point_files if m.name.lower() == (config.member or "").lower()
+                    ]
+                    if not found:
+                        self.rejections.append(
+                            Rejection(
+                                self.survey.images,
+                                config.member or "",
+                                None,
+                                "point file not found in the image source",
+                            )
+                        )
+                        return pd.DataFrame()
+                    source, name = found[0].data, found[0].uri
+                frame, rejected = read_point_csv(
+                    source, self.labelset, label_map=mapping, image_sizes=image_sizes, name=name
+                )
+        except (OSError, ValueError) as error:
+            self.rejections.append(
+                Rejection(config.path or self.survey.images, config.member or "", None, str(error))
+            )
+            return pd.DataFrame()
+        self.rejections.extend(rejected)
+        frame["image_id"] = frame["image"].map(lookup)
+        frame["origin"] = "annotated"
+        if new_ids:
+            self.report.points_excluded = int(frame.attrs.get("excluded", 0))
+        return frame
+
+    def import_masks(self, new_images: list[_NewImage]) -> pd.DataFrame:
+        """Store the dense masks of new images as ground truth; sample points from them when asked."""
+        masks = self.survey.masks
+        assert masks is not None
+        by_id = {image.image_id: image for image in new_images}
+        targets = {
+            mask_stem(i.name): _Target(i.image_id, i.name, i.height, i.width) for i in new_images
+        }
+        sampled: list[pd.DataFrame] = []
+        stored = _store_masks(
+            self.catalog, self.survey, masks, self.original, self.labelset, targets, self.rejections,
+            kind="ground_truth", reject_unmatched=False,
+        )  # fmt: skip
+        found: set[str] = set()
+        for target, mask, item in stored:
+            by_id[target.image_id].mask_uri = item.uri
+            found.add(target.image_id)
+            self.report.masks_added += 1
+            if self.survey.sample_points is not None:
+                drawn = sample_points(
+                    mask, self.survey.sample_points.n, self.survey.sample_points.seed
+                )
+                sampled.append(
+                    pd.DataFrame(
+                        {
+                            "image_id": target.image_id,
+                            "image": target.name,
+                            "row": drawn.rows,
+                            "column": drawn.cols,
+                            "label_code": [self.labelset.codes[c] for c in drawn.classes],
+                            "class_index": drawn.classes,
+                            "annotator": None,
+                            "date": None,
+                            "origin": "sampled",
+                        }
+                    )
+                )
+        if self.survey.sample_points is not None:
+            for image in new_images:
+                if image.image_id not in found:
+                    reason = "no usable dense mask to sample points from"
+                    self.rejections.append(Rejection(self.survey.images, image.name, None, reason))
+        return pd.concat(sampled, ignore_index=True) if sampled else pd.DataFrame()
+
+
 def ingest_survey(catalog: Catalog, survey_id: str) -> IngestReport:
     """Ingest one survey (idempotent); returns counts, timing and every rejection."""
     started = time.perf_counter()
     survey = catalog.survey(survey_id)
     root = catalog.storage.root
-    report = IngestReport(survey=survey.id)
     ensure_demo(survey)
-    original = load_labelset(survey)
-    labelset = effective_labelset(survey, original)
+    state = _SurveyIngest(catalog, survey)
+    report, rejections, labelset = state.report, state.rejections, state.labelset
     _check_labelset(root, survey, labelset)
-
-    existing = parquet.read_images(root, survey.id)
-    names_to_ids: dict[str, str] = dict(zip(existing["name"], existing["image_id"]))
-    sizes_by_id: dict[str, tuple[int, int]] = {
-        i: (int(h), int(w))
-        for i, h, w in zip(existing["image_id"], existing["height"], existing["width"])
-    }
-    ids_to_names = {i: n for n, i in names_to_ids.items()}
-    rejections: list[Rejection] = []
-    new_images, point_files = _scan_images(
-        catalog, survey, names_to_ids, ids_to_names, sizes_by_id, rejections, report
-    )
+    new_images, point_files = state.scan_images()
 
     new_ids = {image.image_id for image in new_images}
     points = pd.DataFrame(columns=[*POINT_COLUMNS, "image_id", "origin"])
     if survey.masks is not None and new_images:
-        points = _import_masks(catalog, survey, original, labelset, new_images, rejections, report)
+        points = state.import_masks(new_images)
     if survey.points is not None:
-        points = _read_points(
-            survey, labelset, names_to_ids, sizes_by_id, new_ids, point_files, rejections, report
-        )
+        points = state.read_points(new_ids, point_files)
 
     if not points.empty:
         points = points[points["image_id"].isin(new_ids)]
@@ -246,142 +422,6 @@ def _point_file_wanted(survey: Survey) -> tuple[str, ...]:
     if points is None or points.path is not None:
         return ()
     return (".txt",) if points.format == "mlc" else (points.member.lower(),)  # type: ignore[union-attr]
-
-
-def _scan_images(
-    catalog: Catalog,
-    survey: Survey,
-    names_to_ids: dict[str, str],
-    ids_to_names: dict[str, str],
-    sizes_by_id: dict[str, tuple[int, int]],
-    rejections: list[Rejection],
-    report: IngestReport,
-) -> tuple[list[_NewImage], list[Member]]:
-    """Stream the image source; decode new images on a few threads (Pillow releases the GIL),
-    with a bounded window so memory stays flat however large the archive."""
-    limits = catalog.ingest
-    image_suffixes = tuple(s.lower() for s in limits.image_extensions)
-    extra = _point_file_wanted(survey)
-    point_files: list[Member] = []
-    new_images: list[_NewImage] = []
-    source = survey.images
-    threads = max(1, min(4, os.cpu_count() or 1))
-    pending: deque[tuple[Member, str, Future]] = deque()
-
-    def settle(item: Member, image_id: str, future: Future) -> None:
-        try:
-            height, width = future.result()
-        except ImageError as error:
-            rejections.append(Rejection(source, item.name, None, error.reason))
-            del names_to_ids[item.name], ids_to_names[image_id]
-            return
-        new_images.append(_NewImage(image_id, item.name, item.uri, height, width, len(item.data)))
-        sizes_by_id[image_id] = (height, width)
-
-    with ThreadPoolExecutor(max_workers=threads) as pool:
-        try:
-            members = iter_members(
-                source, max_bytes=limits.max_member_bytes, suffixes=image_suffixes + extra
-            )
-            for item in members:
-                if isinstance(item, Rejection):
-                    rejections.append(item)
-                    continue
-                if extra and item.name.lower().endswith(extra):
-                    point_files.append(item)
-                    continue
-                report.bytes += len(item.data)
-                image_id = sha256_hex(item.data)
-                if image_id in ids_to_names:
-                    if ids_to_names[image_id] == item.name:
-                        report.images_skipped += 1
-                    else:
-                        reason = f"duplicate image: same bytes as {ids_to_names[image_id]!r}"
-                        rejections.append(Rejection(source, item.name, None, reason))
-                    continue
-                if item.name in names_to_ids:
-                    reason = (
-                        "image name already ingested with different content "
-                        f"(stored id {names_to_ids[item.name][:12]}...)"
-                    )
-                    rejections.append(Rejection(source, item.name, None, reason))
-                    continue
-                names_to_ids[item.name] = image_id
-                ids_to_names[image_id] = item.name
-                future = pool.submit(
-                    verify_image, item.data, max_pixels=limits.max_pixels, name=item.name
-                )
-                pending.append((item, image_id, future))
-                while len(pending) > 2 * threads:
-                    settle(*pending.popleft())
-        except OSError as error:
-            reason = (
-                str(error) if isinstance(error, ArchiveError) else f"unreadable source ({error})"
-            )
-            rejections.append(Rejection(source, "", None, reason.removeprefix(f"{source}: ")))
-        while pending:
-            settle(*pending.popleft())
-    return new_images, point_files
-
-
-def _read_points(
-    survey: Survey,
-    labelset: LabelSet,
-    names_to_ids: Mapping[str, str],
-    sizes_by_id: Mapping[str, tuple[int, int]],
-    new_ids: set[str],
-    point_files: list[Member],
-    rejections: list[Rejection],
-    report: IngestReport,
-) -> pd.DataFrame:
-    config = survey.points
-    assert config is not None
-    lookup = _image_lookup(names_to_ids)
-    image_sizes = {alias: sizes_by_id[image_id] for alias, image_id in lookup.items()}
-    mapping = label_map(survey)
-    try:
-        if config.format == "mlc":
-            if config.path is not None:
-                files = [
-                    (m.name, m.data)
-                    for m in iter_members(config.path, suffixes=(".txt",))
-                    if isinstance(m, Member)
-                ]
-            else:
-                files = [(m.name, m.data) for m in point_files]
-            frame, rejected = read_mlc_points(
-                files, labelset, label_map=mapping, image_sizes=image_sizes
-            )
-        else:
-            if config.path is not None:
-                source, name = config.path, config.path
-            else:
-                found = [m for m in point_files if m.name.lower() == (config.member or "").lower()]
-                if not found:
-                    rejections.append(
-                        Rejection(
-                            survey.images,
-                            config.member or "",
-                            None,
-                            "point file not found in the image source",
-                        )
-                    )
-                    return pd.DataFrame()
-                source, name = found[0].data, found[0].uri
-            frame, rejected = read_point_csv(
-                source, labelset, label_map=mapping, image_sizes=image_sizes, name=name
-            )
-    except (OSError, ValueError) as error:
-        rejections.append(
-            Rejection(config.path or survey.images, config.member or "", None, str(error))
-        )
-        return pd.DataFrame()
-    rejections.extend(rejected)
-    frame["image_id"] = frame["image"].map(lookup)
-    frame["origin"] = "annotated"
-    if new_ids:
-        report.points_excluded = int(frame.attrs.get("excluded", 0))
-    return frame
 
 
 @dataclass(frozen=True)
@@ -472,57 +512,6 @@ def _store_masks(
     ):
         store.write(survey.id, target.image_id, mask, None, attrs, kind=kind)
         yield target, mask, item
-
-
-def _import_masks(
-    catalog: Catalog,
-    survey: Survey,
-    original: LabelSet,
-    labelset: LabelSet,
-    new_images: list[_NewImage],
-    rejections: list[Rejection],
-    report: IngestReport,
-) -> pd.DataFrame:
-    """Store the dense masks of new images as ground truth; sample points from them when asked."""
-    masks = survey.masks
-    assert masks is not None
-    by_id = {image.image_id: image for image in new_images}
-    targets = {
-        mask_stem(i.name): _Target(i.image_id, i.name, i.height, i.width) for i in new_images
-    }
-    sampled: list[pd.DataFrame] = []
-    stored = _store_masks(
-        catalog, survey, masks, original, labelset, targets, rejections,
-        kind="ground_truth", reject_unmatched=False,
-    )  # fmt: skip
-    found: set[str] = set()
-    for target, mask, item in stored:
-        by_id[target.image_id].mask_uri = item.uri
-        found.add(target.image_id)
-        report.masks_added += 1
-        if survey.sample_points is not None:
-            drawn = sample_points(mask, survey.sample_points.n, survey.sample_points.seed)
-            sampled.append(
-                pd.DataFrame(
-                    {
-                        "image_id": target.image_id,
-                        "image": target.name,
-                        "row": drawn.rows,
-                        "column": drawn.cols,
-                        "label_code": [labelset.codes[c] for c in drawn.classes],
-                        "class_index": drawn.classes,
-                        "annotator": None,
-                        "date": None,
-                        "origin": "sampled",
-                    }
-                )
-            )
-    if survey.sample_points is not None:
-        for image in new_images:
-            if image.image_id not in found:
-                reason = "no usable dense mask to sample points from"
-                rejections.append(Rejection(survey.images, image.name, None, reason))
-    return pd.concat(sampled, ignore_index=True) if sampled else pd.DataFrame()
 
 
 def _images_frame(survey: Survey, images: list[_NewImage]) -> pd.DataFrame:

@@ -74,7 +74,7 @@ def test_benchmark_writes_table_plot_and_grid(eilat_dir: Path, tmp_path: Path) -
     assert sum(by[(m, 50)] > by[(m, 10)] for m in methods[:4]) >= 3
     assert by[("fast-multilevel", 50)] > 0.2
 
-    paths = write_benchmark(result, tmp_path)
+    paths = {name: Path(uri) for name, uri in write_benchmark(result, tmp_path).items()}
     assert pd.read_parquet(paths["table_parquet"]).equals(table)
     markdown = paths["table_markdown"].read_text()
     assert markdown.count("\n") == len(table) + 2 and "| coralseg | 50 | 3 |" in markdown

@@ -122,7 +122,12 @@ def _register_benchmark(subparsers: argparse._SubParsersAction) -> None:
 def _benchmark(args: argparse.Namespace) -> int:
     from plas.baselines.registry import MethodRegistry
     from plas.catalog import load_catalog, parse_catalog
-    from plas.report.benchmark import load_benchmark_data, run_benchmark, write_benchmark
+    from plas.report.benchmark import (
+        load_benchmark_data,
+        run_benchmark,
+        table_markdown,
+        write_benchmark,
+    )
 
     if args.catalog is not None:
         catalog = load_catalog(args.catalog)
@@ -178,8 +183,8 @@ def _benchmark(args: argparse.Namespace) -> int:
         )
         out = args.out if len(survey_ids) == 1 else args.out / survey_id
         paths = write_benchmark(result, out)
-        print(paths["table_markdown"].read_text())
-        print("wrote " + ", ".join(str(p) for p in paths.values()), file=sys.stderr)
+        print(table_markdown(result.table, result.labelset))
+        print("wrote " + ", ".join(paths.values()), file=sys.stderr)
     return 1 if skipped else 0
 
 

@@ -31,6 +31,7 @@ from plas.quarantine import Rejection
 from plas.report import DEFAULT_METHODS, DEFAULT_POINTS, output_paths
 from plas.report.figures import GridRow, plot_miou_vs_points, plot_qualitative_grid
 from plas.store.archive import Member, iter_members
+from plas.store.outputs import OutputFolder
 
 # Images per method call: the engine batches inside a call; results are scored and dropped after.
 IMAGES_PER_CALL = 8
@@ -168,10 +169,12 @@ def table_markdown(table: pd.DataFrame, labelset: LabelSet) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_benchmark(result: BenchmarkResult, out_dir: str | Path) -> dict[str, Path]:
-    """Write table.parquet, table.md, miou_vs_points.png and grid.png into ``out_dir``."""
+def write_benchmark(result: BenchmarkResult, out_dir: str | Path) -> dict[str, str]:
+    """Write benchmark.parquet, benchmark.md, miou_vs_points.png and grid.png into ``out_dir``
+    (a folder or a URL, see :mod:`plas.store.outputs`); returns where each one is."""
+    folder = OutputFolder(out_dir)
     paths = output_paths(
-        out_dir,
+        folder.local,
         table_parquet="benchmark.parquet",
         table_markdown="benchmark.md",
         plot="miou_vs_points.png",
@@ -183,10 +186,11 @@ def write_benchmark(result: BenchmarkResult, out_dir: str | Path) -> dict[str, P
         paths["grid"] = plot_qualitative_grid(
             result.grid_rows,
             result.labelset,
-            Path(out_dir) / "grid.png",
+            folder.local_path("grid.png"),
             title=f"{result.grid_points} points per image",
         )
-    return paths
+    folder.publish(path.name for path in paths.values())
+    return {name: folder.uri_of(path.name) for name, path in paths.items()}
 
 
 def downscale_pair(
