@@ -25,6 +25,7 @@ from typing import Any, Literal
 from distributed import Client
 
 from plas.cache_keys import stable_hash
+from plas.store.outputs import is_remote
 
 SCHEDULER_ENV = "PLAS_DASK_SCHEDULER"
 RESULT_STORAGE_ENV = "PLAS_RESULT_STORAGE"
@@ -151,10 +152,6 @@ def worker_slots(client: Client) -> int:
     return max(1, sum(int(info.get("nthreads", 1)) for info in workers.values()))
 
 
-def _is_url(location: str) -> bool:
-    return "://" in location and not location.startswith("file://")
-
-
 def result_storage_location(storage_root: str) -> str:
     """Where Prefect keeps cached task results: the override, else under the storage root."""
     override = os.environ.get(RESULT_STORAGE_ENV)
@@ -170,7 +167,7 @@ def result_storage(storage_root: str) -> Path | Any:
     saved under a name derived from the URL (idempotent).
     """
     location = result_storage_location(storage_root)
-    if not _is_url(location):
+    if not is_remote(location):
         path = Path(location.removeprefix("file://")).expanduser().resolve()
         path.mkdir(parents=True, exist_ok=True)
         return path

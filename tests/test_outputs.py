@@ -25,7 +25,7 @@ def test_published_files_reach_the_bucket_and_a_new_cache_fetches_them(
     writer.local_path("best.pt").write_bytes(b"first")
     writer.local_path("eval/scores.json").write_text("{}")
     assert writer.publish(["best.pt"]) == [f"{uri}/best.pt"]
-    assert writer.publish_tree("eval") == [f"{uri}/eval/scores.json"]
+    assert writer.publish(["eval/scores.json"]) == [f"{uri}/eval/scores.json"]
     fs = fsspec.filesystem("s3", skip_instance_cache=True)
     assert fs.cat(f"{uri}/best.pt") == b"first"
 

@@ -126,11 +126,8 @@ def evaluate_segmenter(
         return result
     folder = OutputFolder(out_dir)
     written = write_evaluation(result, folder.local)
-    names = [Path(path).name for path in written.files.values()]
-    folder.publish(names)
-    return replace(
-        written, files={k: folder.uri_of(Path(v).name) for k, v in written.files.items()}
-    )
+    uris = folder.publish(Path(path).name for path in written.files.values())
+    return replace(written, files=dict(zip(written.files, uris, strict=True)))
 
 
 def write_evaluation(result: EvaluationResult, out_dir: Path) -> EvaluationResult:

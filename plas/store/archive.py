@@ -20,6 +20,7 @@ from pathlib import Path, PurePosixPath
 import fsspec
 
 from plas.quarantine import Rejection
+from plas.store.outputs import is_remote
 
 _SKIPPED_PARTS = ("__MACOSX",)
 
@@ -158,7 +159,7 @@ def _tar_members(uri: str, max_bytes: int, wanted: Wanted) -> Iterator[Member | 
 
 
 def _folder_members(uri: str, max_bytes: int, wanted: Wanted) -> Iterator[Member | Rejection]:
-    if "://" not in uri or uri.startswith("file://"):
+    if not is_remote(uri):
         yield from _local_folder_members(Path(uri.removeprefix("file://")), max_bytes, wanted)
         return
     fs, base = fsspec.core.url_to_fs(uri)

@@ -27,6 +27,7 @@ CACHE_ENV = "PLAS_CACHE_DIR"
 
 
 def is_remote(uri: str | Path) -> bool:
+    """The one rule for "read this through fsspec": a URL, but not a ``file://`` one."""
     text = str(uri)
     return "://" in text and not text.startswith("file://")
 
@@ -73,12 +74,6 @@ class OutputFolder:
                 self._remember(name)
             uris.append(self.uri_of(name))
         return uris
-
-    def publish_tree(self, folder: str) -> list[str]:
-        """Publish every file below the local sub-folder ``folder``."""
-        base = self.local / folder
-        names = sorted(str(p.relative_to(self.local)) for p in base.rglob("*") if p.is_file())
-        return self.publish(names)
 
     def fetch(self, name: str) -> Path | None:
         """The local path of ``name``, brought from the remote folder when it differs from the

@@ -30,6 +30,7 @@ import pyarrow.parquet as pq
 
 from plas.labels.labelset import LabelSet
 from plas.quarantine import Rejection
+from plas.store.outputs import is_remote
 
 SCHEMA_VERSION = "1"
 CATALOG_DIR = "catalog"
@@ -105,7 +106,7 @@ SCHEMAS = {
 def filesystem(root: str | Path) -> tuple[pafs.FileSystem, str]:
     """A pyarrow filesystem and the path of ``root`` on it (local paths use pyarrow's own)."""
     text = str(root)
-    if "://" not in text or text.startswith("file://"):
+    if not is_remote(text):
         local = text.removeprefix("file://")
         return pafs.LocalFileSystem(), str(Path(local).expanduser().resolve())
     fs, path = fsspec.core.url_to_fs(text)
