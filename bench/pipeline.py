@@ -18,13 +18,12 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import sys
-import tempfile
 import textwrap
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from workspace import REPO, offline_workspace
+
 SURVEY = "bench"
 
 
@@ -137,10 +136,7 @@ def main() -> None:
     from plas.ingest import ingest_survey
 
     names = sorted(p.name for p in (args.data / "images").glob("*.png"))
-    work = Path(tempfile.mkdtemp(prefix="plas-bench-pipeline-"))
-    os.environ.setdefault("PREFECT_HOME", str(work / "prefect"))
-    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    os.environ.setdefault("DO_NOT_TRACK", "1")
+    work = offline_workspace("plas-bench-pipeline-")
     catalogs = {}
     for label, chosen in (("warm", names[:2]), ("timed", names[: args.images])):
         for workers in (1, 2):
@@ -184,9 +180,7 @@ def main() -> None:
         f"\nscaling 1 -> 2 workers: {scaling:.2f}x images/s; flow (1 worker) vs engine alone: "
         f"{rows[1][2] / engine:.2f}x the time per image"
     )
-    shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, str(REPO))
     main()

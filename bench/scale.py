@@ -23,7 +23,6 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -32,8 +31,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from PIL import Image
+from workspace import offline_workspace
 
-REPO = Path(__file__).resolve().parents[1]
 SURVEY = "scale"
 
 
@@ -138,9 +137,10 @@ def check_complete(catalog: Path, images: int) -> None:
         )
 
 
-def engine_alone(survey: Path, images: int) -> float:
+def engine_alone(survey: Path, images: int, copies: int = 1) -> float:
     """Seconds per image of plas.propagate at one thread, in a fresh process, on the first
-    ``images`` images of the survey (one warm-up first, as a worker has)."""
+    ``images`` images of the survey (one warm-up first, as a worker has); with ``copies``, that
+    many such processes run at once (as the workers do) and their mean is returned."""
     code = textwrap.dedent(
         f"""\
         import sys, time
@@ -171,10 +171,17 @@ def engine_alone(survey: Path, images: int) -> float:
         print((time.perf_counter() - started) / (len(images) - 1))
         """
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], check=True, capture_output=True, text=True
-    ).stdout
-    return float(out.split()[-1])
+    runs = [
+        subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+        for _ in range(copies)
+    ]
+    seconds = []
+    for run in runs:
+        out, _ = run.communicate()
+        if run.returncode:
+            raise SystemExit(f"the in-process engine failed (exit {run.returncode})")
+        seconds.append(float(out.split()[-1]))
+    return sum(seconds) / len(seconds)
 
 
 def main() -> None:
@@ -186,10 +193,7 @@ def main() -> None:
     args = parser.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
     grown = sizes[-1] + sizes[-1] // 10
-    work = Path(tempfile.mkdtemp(prefix="plas-bench-scale-"))
-    os.environ.setdefault("PREFECT_HOME", str(work / "prefect"))
-    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    os.environ.setdefault("DO_NOT_TRACK", "1")
+    work = offline_workspace("plas-bench-scale-")
     started = time.perf_counter()
     archive = make_archive(work / "archive", grown, min(args.distinct, grown))
     print(f"archive of {grown} images made in {time.perf_counter() - started:.0f} s", flush=True)
@@ -230,8 +234,11 @@ def main() -> None:
             print(f"{size} images done: {wall:.1f} s", flush=True)
         del os.environ[runtime.SCHEDULER_ENV]
     alone = engine_alone(archive, args.engine_images)
+    side_by_side = engine_alone(archive, args.engine_images, copies=args.workers)
     print(f"\nplas run --no-train, demo images 320x240, ensemble, {args.workers} workers x 1 thread, "
-          f"{os.cpu_count()} CPUs; engine alone at one thread: {alone:.3f} s/image")  # fmt: skip
+          f"{os.cpu_count()} CPUs; engine alone at one thread: {alone:.3f} s/image; "
+          f"{args.workers} such engines at once: {side_by_side:.3f} s/image each "
+          f"({side_by_side / alone:.2f}x)")  # fmt: skip
     print(
         "| images | wall s | wall s/image | target (engine alone / workers) | engine s/image "
         "in workers | vs alone | overhead % | flow peak RSS MB | rerun wall s | "
@@ -245,9 +252,7 @@ def main() -> None:
             f"{on_workers:.3f} | {on_workers / alone:.2f}x | {100 * overhead:.1f} | {rss:.0f} | "
             f"{rerun:.1f} | {grown_text} |"
         )
-    shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, str(REPO))
     main()

@@ -515,10 +515,10 @@ def load_moorea(
     """The Moorea CoralNet export at ``max_side``: images and their points (``Off`` dropped, as
     the README's catalogue does), and the number of classes."""
     from plas.baselines.common import resize_image, working_shape
-    from plas.labels.coralnet import points_by_image, read_coralnet_points
+    from plas.labels.coralnet import points_by_image, read_point_csv
 
     labelset = read_labelset(folder / "labelset.csv", "coralnet").without(["Off"])
-    table, _ = read_coralnet_points(
+    table, _ = read_point_csv(
         folder / "all_annotations.csv", labelset, label_map={"Off": None}
     )
     result = []

@@ -12,14 +12,13 @@ from typing import Any
 
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import CacheKeyFnPolicy
-from prefect.tasks import exponential_backoff
 from pydantic import BaseModel, Field
 
 from plas.catalog import Catalog, load_catalog
 from plas.config import EncoderTrainConfig
 from plas_flows import runtime
 from plas_flows.params import TrainEncoderParams
-from plas_flows.retry import is_transient
+from plas_flows.retry import transient_retries
 
 
 class EncoderTrainingSummary(BaseModel):
@@ -41,9 +40,7 @@ def _encoder_cache_key(context: Any, parameters: dict[str, Any]) -> str:
     name="train-encoder",
     cache_policy=CacheKeyFnPolicy(cache_key_fn=_encoder_cache_key),
     persist_result=True,
-    retries=2,
-    retry_delay_seconds=exponential_backoff(backoff_factor=5),
-    retry_condition_fn=is_transient,
+    **transient_retries(backoff_factor=5),
 )
 def train_encoder_task(
     catalog: Catalog, survey_ids: list[str], out: str, config: EncoderTrainConfig, cache_key: str
@@ -65,11 +62,11 @@ def train_encoder_task(
 @flow(name="train-encoder", log_prints=True)
 def train_encoder(params: TrainEncoderParams) -> EncoderTrainingSummary:
     """Train the SSN encoder on the dense masks or the points of the catalog's surveys."""
-    from plas.encoder.catalog import default_weights_path, encoder_training_key, training_surveys
+    from plas.encoder.catalog import default_weights_uri, encoder_training_key, training_surveys
 
     catalog = load_catalog(params.catalog)
     surveys = training_surveys(catalog, params.surveys)
-    out = params.out or str(default_weights_path(catalog, surveys, params.config))
+    out = params.out or default_weights_uri(catalog, surveys, params.config)
     storage = runtime.result_storage(catalog.storage.root)
     return train_encoder_task.with_options(result_storage=storage)(
         catalog,

@@ -10,7 +10,6 @@ from typing import Any
 
 from prefect import flow, task
 from prefect.cache_policies import CacheKeyFnPolicy
-from prefect.tasks import exponential_backoff
 from pydantic import BaseModel, Field
 
 from plas.cache_keys import cache_key
@@ -18,7 +17,7 @@ from plas.catalog import Catalog, load_catalog
 from plas.store.outputs import join
 from plas_flows import runtime
 from plas_flows.params import FlowParams
-from plas_flows.retry import is_transient
+from plas_flows.retry import transient_retries
 
 
 class EvaluateParams(FlowParams):
@@ -71,9 +70,7 @@ def _evaluation_key(context: Any, parameters: dict[str, Any]) -> str:
     name="evaluate-segmenter",
     cache_policy=CacheKeyFnPolicy(cache_key_fn=_evaluation_key),
     persist_result=True,
-    retries=2,
-    retry_delay_seconds=exponential_backoff(backoff_factor=2),
-    retry_condition_fn=is_transient,
+    **transient_retries(backoff_factor=2),
 )
 def evaluate_task(catalog: Catalog, model_path: str, model_sha256: str) -> SegmenterEvaluation:
     """Scores per evaluated survey (and figures + per-class tables beside the checkpoint)."""
@@ -98,7 +95,7 @@ def evaluate_task(catalog: Catalog, model_path: str, model_sha256: str) -> Segme
 
 @flow(name="evaluate-segmenter", log_prints=True)
 def evaluate_segmenter(params: EvaluateParams) -> SegmenterEvaluation:
-    from plas.segment.card import file_sha256
+    from plas.store.outputs import file_sha256
 
     catalog = load_catalog(params.catalog)
     task_with_storage = evaluate_task.with_options(

@@ -9,12 +9,11 @@ from __future__ import annotations
 
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
-from prefect.tasks import exponential_backoff
 from pydantic import BaseModel, Field
 
 from plas.catalog import Catalog, load_catalog
 from plas_flows.params import SurveyParams
-from plas_flows.retry import is_transient
+from plas_flows.retry import transient_retries
 
 
 class IngestSummary(BaseModel):
@@ -37,9 +36,7 @@ class IngestSummary(BaseModel):
     name="ingest-survey",
     task_run_name="ingest-{survey_id}",
     cache_policy=NO_CACHE,
-    retries=2,
-    retry_delay_seconds=exponential_backoff(backoff_factor=2),
-    retry_condition_fn=is_transient,
+    **transient_retries(backoff_factor=2),
 )
 def ingest_task(catalog: Catalog, survey_id: str) -> IngestSummary:
     from plas.ingest import ingest_survey as ingest

@@ -11,14 +11,13 @@ from typing import Any
 
 from prefect import flow, task
 from prefect.cache_policies import CacheKeyFnPolicy
-from prefect.tasks import exponential_backoff
 from pydantic import BaseModel, Field
 
 from plas.cache_keys import cache_key
 from plas.catalog import Catalog, load_catalog
 from plas_flows import runtime
 from plas_flows.params import SurveyParams
-from plas_flows.retry import is_transient
+from plas_flows.retry import transient_retries
 
 
 class PredictParams(SurveyParams):
@@ -45,9 +44,7 @@ def _prediction_key(context: Any, parameters: dict[str, Any]) -> str:
     name="predict-survey",
     cache_policy=CacheKeyFnPolicy(cache_key_fn=_prediction_key),
     persist_result=True,
-    retries=2,
-    retry_delay_seconds=exponential_backoff(backoff_factor=2),
-    retry_condition_fn=is_transient,
+    **transient_retries(backoff_factor=2),
 )
 def predict_task(
     catalog: Catalog, survey: str, model_path: str, model_sha256: str, image_ids: list[str]
@@ -71,7 +68,7 @@ def predict_task(
 
 @flow(name="predict-survey", log_prints=True)
 def predict_survey(params: PredictParams) -> PredictionSummary:
-    from plas.segment.card import file_sha256
+    from plas.store.outputs import file_sha256
     from plas.store.parquet import read_images
 
     catalog = load_catalog(params.catalog)

@@ -25,7 +25,6 @@ from prefect.artifacts import (
 from prefect.cache_policies import NO_CACHE, CacheKeyFnPolicy
 from prefect.futures import as_completed
 from prefect.task_runners import ThreadPoolTaskRunner
-from prefect.tasks import exponential_backoff
 from pydantic import BaseModel
 
 from plas.catalog import Catalog, load_catalog
@@ -45,7 +44,7 @@ from plas.store import parquet
 from plas.store.masks import MaskStore
 from plas_flows import runtime
 from plas_flows.params import PropagateParams
-from plas_flows.retry import is_transient
+from plas_flows.retry import is_transient, transient_retries
 from plas_flows.worker import EncoderPlugin, Shard, plugin_name, propagate_shard
 
 # Prefect threads that wait on Dask futures; more than any cluster here has task slots, so Dask,
@@ -72,10 +71,8 @@ class PropagationSummary(BaseModel):
     name="propagate-shard",
     task_run_name="propagate-{shard.survey}-{index}",
     cache_policy=NO_CACHE,  # the mask store is the cache (see the module docstring)
-    retries=3,
-    retry_delay_seconds=exponential_backoff(backoff_factor=2),
+    **transient_retries(backoff_factor=2, retries=3),
     retry_jitter_factor=0.5,
-    retry_condition_fn=is_transient,
 )
 def propagate_shard_task(
     shard: Shard, index: int, resources: dict[str, float] | None

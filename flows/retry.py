@@ -6,6 +6,7 @@ from typing import Any
 
 from distributed import KilledWorker
 from distributed.comm.core import CommClosedError
+from prefect.tasks import exponential_backoff
 
 TRANSIENT = (OSError, KilledWorker, CommClosedError, TimeoutError, ConnectionError)
 
@@ -17,6 +18,16 @@ def is_transient_error(error: BaseException | None) -> bool:
     if isinstance(error, TRANSIENT):
         return True
     return type(error).__name__ == "OutOfMemoryError"  # torch.cuda.OutOfMemoryError
+
+
+def transient_retries(backoff_factor: float, retries: int = 2) -> dict[str, Any]:
+    """A task's retry options: ``retries`` more tries with exponential backoff, for transient
+    faults only."""
+    return {
+        "retries": retries,
+        "retry_delay_seconds": exponential_backoff(backoff_factor=backoff_factor),
+        "retry_condition_fn": is_transient,
+    }
 
 
 def is_transient(task: Any, task_run: Any, state: Any) -> bool:

@@ -13,7 +13,6 @@ from typing import Any
 
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import CacheKeyFnPolicy
-from prefect.tasks import exponential_backoff
 from pydantic import BaseModel, Field
 
 from plas.cache_keys import cache_key
@@ -21,7 +20,7 @@ from plas.catalog import Catalog, load_catalog
 from plas_flows import runtime
 from plas_flows.evaluate import SurveyEvaluation, evaluate_task
 from plas_flows.params import TrainParams
-from plas_flows.retry import is_transient
+from plas_flows.retry import transient_retries
 
 
 class TrainingSummary(BaseModel):
@@ -57,9 +56,7 @@ def _train_cache_key(context: Any, parameters: dict[str, Any]) -> str:
     name="train-segmenter",
     cache_policy=CacheKeyFnPolicy(cache_key_fn=_train_cache_key),
     persist_result=True,
-    retries=2,
-    retry_delay_seconds=exponential_backoff(backoff_factor=5),
-    retry_condition_fn=is_transient,
+    **transient_retries(backoff_factor=5),
 )
 def train_task(catalog: Catalog, out_dir: str, dataset_hash: str) -> TrainingSummary:
     """Train (resuming from ``out_dir/last.pt`` when present) and return the checkpoints."""
@@ -129,6 +126,6 @@ def train_then_evaluate(catalog: Catalog, params: TrainParams) -> TrainEvaluatio
 
 
 def _sha256(path: str) -> str:
-    from plas.segment.card import file_sha256
+    from plas.store.outputs import file_sha256
 
     return file_sha256(path)

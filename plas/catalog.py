@@ -367,7 +367,7 @@ def _resolve_paths(catalog: Catalog, base: Path) -> Catalog:
             )
         surveys.append(survey.model_copy(update=update))
     engine = catalog.propagation.engine
-    engine = engine.model_copy(update={"weights": _resolve_path(engine.weights, base)})
+    engine = engine.model_copy(update={"weights": _resolve(engine.weights, base)})
     training = catalog.training.model_copy(
         update={
             "encoder_weights": _resolve_path(catalog.training.encoder_weights, base),

@@ -7,11 +7,21 @@ catalogue, the CLI and the flows all share one set of defaults.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+
+
+def _uri_text(value: Any) -> Any:
+    return os.fspath(value) if isinstance(value, os.PathLike) else value
+
+
+# A local path or a URL (s3://, gs://, ... read through fsspec): kept as text, since a Path would
+# turn "s3://bucket" into "s3:/bucket".
+Uri = Annotated[str, BeforeValidator(_uri_text)]
 
 
 class Strict(BaseModel):
@@ -48,7 +58,9 @@ class EngineConfig(Strict):
         "code); 'plain': Lab of the [0, 1] image",
     )
     feature_channels: int = Field(100, ge=6, description="C, total feature channels incl. XYLab")
-    weights: Path | None = Field(None, description="local encoder state dict; None = seeded random")
+    weights: Uri | None = Field(
+        None, description="encoder state dict, a local path or a URL; None = seeded random"
+    )
     num_superpixels: int = Field(100, ge=1, description="K")
     pixels_per_step: int = Field(3000, ge=1, description="pixels drawn per distortion-loss step")
     learning_rate: float = Field(0.1, gt=0)

@@ -27,6 +27,7 @@ from plas.engine.survey import SurveyClassifier
 from plas.labels.labelset import LabelSet
 from plas.labels.points import Points
 from plas.quarantine import Rejection
+from plas.store.outputs import file_sha256
 
 # Columns of the points table, in the order of Points(rows, cols, classes).
 POINT_COLUMNS = ("row", "column", "class_index")
@@ -65,10 +66,14 @@ class MaskSink(Protocol):
     def write(self, job: ImageJob, image: np.ndarray, result: PropagationResult) -> None: ...
 
 
-def mask_key(image_id: str, points: Points, config: PropagationConfig) -> str:
-    """The cache key of one mask: image content hash, its points, the configuration, the code."""
+def mask_key(
+    image_id: str, points: Points, config: PropagationConfig, weights_sha256: str | None = None
+) -> str:
+    """The cache key of one mask: image content hash, its points, the configuration, the
+    encoder weights by content (``config`` names them only by path), the code."""
     columns = (points.rows, points.cols, points.classes)
-    return cache_key("mask", image_id, config, *(np.asarray(c, dtype=np.int32) for c in columns))
+    arrays = (np.asarray(c, dtype=np.int32) for c in columns)
+    return cache_key("mask", image_id, config, weights_sha256, *arrays)
 
 
 def mask_attributes(config: PropagationConfig, labelset: LabelSet) -> dict[str, Any]:
@@ -90,13 +95,15 @@ def survey_jobs(catalog: Catalog, survey: str) -> list[ImageJob]:
     images = parquet.read_images(root, survey).sort_values("name")
     points = parquet.read_points(root, survey)
     config = catalog.propagation_for(survey, parquet.read_labelset(root, survey))
+    weights = config.engine.weights
+    weights_sha256 = None if weights is None else file_sha256(weights)
     by_image = dict(tuple(points.groupby("image_id", sort=False)))
     empty = pd.DataFrame({column: [] for column in POINT_COLUMNS})
     jobs = []
     for image in images.itertuples(index=False):
         rows = by_image.get(image.image_id, empty)
         image_points = Points(*(rows[c].to_numpy(np.int32) for c in POINT_COLUMNS))
-        key = mask_key(image.image_id, image_points, config)
+        key = mask_key(image.image_id, image_points, config, weights_sha256)
         jobs.append(ImageJob(image.image_id, image.name, image.uri, image_points, key))
     if config.engine.unlabelled_rule == "survey":
         # Every mask then depends on every image's points (through the survey classifier).

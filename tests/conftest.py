@@ -109,12 +109,18 @@ def s3_bucket(tmp_path_factory, monkeypatch_module):
 
     import fsspec
 
+    from s3fs import S3FileSystem
+
+    # fsspec caches one client per set of arguments, and the endpoint comes from the
+    # environment: a client left by another module's server would call a closed port.
+    S3FileSystem.clear_instance_cache()
     bucket = f"plas-test-{uuid.uuid4().hex[:12]}"  # moto's buckets outlive a server in-process
     fsspec.filesystem("s3", skip_instance_cache=True).mkdir(bucket)
     try:
         yield f"s3://{bucket}"
     finally:
         server.stop()
+        S3FileSystem.clear_instance_cache()
 
 
 @pytest.fixture(scope="module")

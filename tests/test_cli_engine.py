@@ -20,7 +20,7 @@ from plas.cli import main
 from plas.config import EngineConfig, PropagationConfig
 from plas.engine.features import build_encoder
 from plas.images import read_image
-from plas.labels.coralnet import points_by_image, read_coralnet_points
+from plas.labels.coralnet import points_by_image, read_point_csv
 from plas.labels.labelset import read_labelset
 from plas.labels.masks import read_index_mask
 from plas.report.overlay import palette_for
@@ -219,7 +219,7 @@ def test_propagate_uses_the_weights_file_like_the_library_does(
     assert main([*args, "--single", "--weights", str(weights), "--max-side", "100"]) == 0
 
     labelset = read_labelset(survey / "labelset.txt", "index_names")
-    table, _ = read_coralnet_points(survey / "points.csv", labelset)
+    table, _ = read_point_csv(survey / "points.csv", labelset)
     points = points_by_image(table)
     config = PropagationConfig(engine=EngineConfig(weights=weights, max_side=100), ensemble=False)
     default = PropagationConfig(engine=EngineConfig(max_side=100), ensemble=False)
@@ -247,7 +247,7 @@ def test_propagate_with_the_survey_rule_matches_the_library(survey: Path, tmp_pa
     assert main([*args, "--single", "--max-side", "100", "--unlabelled-rule", "survey"]) == 0
 
     labelset = read_labelset(survey / "labelset.txt", "index_names")
-    table, _ = read_coralnet_points(survey / "points.csv", labelset)
+    table, _ = read_point_csv(survey / "points.csv", labelset)
     points = points_by_image(table)
     engine = EngineConfig(max_side=100, unlabelled_rule="survey")
     config = PropagationConfig(engine=engine, ensemble=False)

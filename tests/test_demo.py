@@ -2,7 +2,7 @@ import numpy as np
 from PIL import Image
 
 from plas.demo import DEMO_CLASSES, demo_survey_exists, write_demo_survey
-from plas.labels.coralnet import read_coralnet_points
+from plas.labels.coralnet import read_point_csv
 from plas.labels.labelset import read_labelset
 
 
@@ -16,7 +16,7 @@ def test_demo_survey_is_deterministic_and_points_agree_with_masks(tmp_path):
         assert np.array_equal(image_a, np.array(Image.open(second / "images" / name)))
     labelset = read_labelset(first / "labelset.csv", "coralnet")
     assert labelset.codes == tuple(c.code for c in DEMO_CLASSES)
-    table, rejected = read_coralnet_points(first / "points.csv", labelset)
+    table, rejected = read_point_csv(first / "points.csv", labelset)
     assert not rejected and len(table) == 2 * 100
     for name, group in table.groupby("image"):
         mask = np.array(Image.open(first / "masks" / name))

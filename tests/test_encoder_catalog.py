@@ -138,3 +138,30 @@ def test_trained_weights_round_trip_into_plas_propagate(catalog_path: Path, tmp_
         for n in names
     )
     assert differing >= 1
+
+
+def test_mask_keys_follow_the_weights_content_not_their_path(
+    catalog_path: Path, tmp_path: Path
+) -> None:
+    """A retrained encoder written over the same file must recompute the survey's masks."""
+    import torch
+
+    from plas.config import EngineConfig
+    from plas.engine.features import build_encoder
+    from plas.stage_one import survey_jobs
+
+    weights = tmp_path / "encoder.pt"
+    catalog = load_catalog(catalog_path)
+
+    def keys_with(seed: int) -> list[str]:
+        torch.save(build_encoder(EngineConfig(seed=seed)).state_dict(), weights)
+        engine = catalog.propagation.engine.model_copy(update={"weights": str(weights)})
+        propagation = catalog.propagation.model_copy(update={"engine": engine})
+        return [
+            j.key
+            for j in survey_jobs(catalog.model_copy(update={"propagation": propagation}), "demo")
+        ]
+
+    first = keys_with(0)
+    assert len(first) == 6 and keys_with(0) == first
+    assert not set(keys_with(1)) & set(first)

@@ -136,9 +136,10 @@ def test_rerun_with_the_same_inputs_is_a_cache_hit(eilat_dir: Path, tmp_path: Pa
     samples = dense_samples(eilat_dir)
     config = EncoderTrainConfig(iterations=2, **TINY)
     first = fit_encoder(samples, config, tmp_path)
-    stamp = first.weights.stat().st_mtime_ns
+    weights = Path(first.weights)
+    stamp = weights.stat().st_mtime_ns
     again = fit_encoder(samples, config, tmp_path)
-    assert again.cache_hit and again.history == [] and again.weights.stat().st_mtime_ns == stamp
+    assert again.cache_hit and again.history == [] and weights.stat().st_mtime_ns == stamp
     assert again.cache_key == first.cache_key
     assert all(torch.equal(again.state_dict[k], v) for k, v in first.state_dict.items())
     # Other settings, other data or another starting encoder are not the same training.
@@ -174,3 +175,31 @@ def test_short_dense_training_lowers_the_loss(eilat_dir: Path) -> None:
     result = fit_encoder(dense_samples(eilat_dir), EncoderTrainConfig(iterations=30, **settings))
     assert result.weights is None and len(result.history) == 30
     assert result.monitor_loss_after < result.monitor_loss_before
+
+
+def test_weights_in_a_bucket_resume_cache_and_load_from_there(
+    eilat_dir: Path, s3_bucket: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Encoder weights under an S3 storage root: each checkpoint reaches the bucket, a longer
+    run on another machine (an empty local cache) resumes from the bucket's checkpoint, a rerun
+    there is a cache hit, and the engine loads the weights by their URL."""
+    import fsspec
+
+    samples = dense_samples(eilat_dir)
+    out = f"{s3_bucket}/models/encoder-run"
+    first = fit_encoder(samples, EncoderTrainConfig(iterations=2, **TINY), out)
+    assert first.weights == f"{out}/encoder.pt"
+    bucket = fsspec.filesystem("s3", skip_instance_cache=True)
+    stored = sorted(p.rsplit("/", 1)[1] for p in bucket.ls(out.removeprefix("s3://")))
+    assert stored == ["encoder.card.json", "encoder.last.pt", "encoder.pt"]
+
+    monkeypatch.setenv("PLAS_CACHE_DIR", str(tmp_path / "other-machine"))
+    longer = EncoderTrainConfig(iterations=4, **TINY)
+    resumed = fit_encoder(samples, longer, out)
+    assert resumed.resumed_from_iteration == 2 and not resumed.cache_hit
+    monkeypatch.setenv("PLAS_CACHE_DIR", str(tmp_path / "third-machine"))
+    again = fit_encoder(samples, longer, out)
+    assert again.cache_hit and again.cache_key == resumed.cache_key
+    loaded = build_encoder(EngineConfig(weights=again.weights)).state_dict()
+    assert all(torch.equal(loaded[k], v) for k, v in resumed.state_dict.items())
+    assert read_card(again.weights)["metrics"]["iterations"] == 4

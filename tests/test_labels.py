@@ -9,7 +9,6 @@ from PIL import Image
 
 from plas.labels.coralnet import (
     points_by_image,
-    read_coralnet_points,
     read_point_csv,
     write_coralnet_points,
 )
@@ -30,7 +29,7 @@ def moorea_labelset(moorea_dir):
 
 
 def test_moorea_export_reads_all_points(moorea_dir, moorea_labelset):
-    df, rejected = read_coralnet_points(moorea_dir / "all_annotations.csv", moorea_labelset)
+    df, rejected = read_point_csv(moorea_dir / "all_annotations.csv", moorea_labelset)
     assert rejected == []
     assert len(df) == 4200
     assert df["image"].nunique() == 21
@@ -114,7 +113,7 @@ def test_bad_csv_rows_are_rejected_and_rest_kept(tmp_path):
         "7,c.jpg,1,1,CCA,x\n"  # 9: no such image
         "8,a.jpg,12.0,3,Off\n"  # 10: good, float spelling of a whole number
     )
-    df, rejected = read_coralnet_points(
+    df, rejected = read_point_csv(
         path, labelset, image_sizes={"a.jpg": (100, 100), "b.jpg": (50, 50)}
     )
     assert len(df) == 2 and df["row"].tolist() == [10, 12]
@@ -133,7 +132,7 @@ def test_label_map_merges_and_excludes(tmp_path):
     labelset = LabelSet.from_codes(["Porit", "CCA"])
     path = tmp_path / "p.csv"
     path.write_text("Name,Row,Column,Label\na,1,1,Off\na,2,2,Monti\na,3,3,CCA\n")
-    df, rejected = read_coralnet_points(path, labelset, label_map={"Off": None, "Monti": "Porit"})
+    df, rejected = read_point_csv(path, labelset, label_map={"Off": None, "Monti": "Porit"})
     assert rejected == [] and df["label_code"].tolist() == ["Porit", "CCA"]
     assert df.attrs["excluded"] == 1
 
@@ -142,15 +141,15 @@ def test_missing_required_column_names_the_file(tmp_path):
     path = tmp_path / "p.csv"
     path.write_text("Name,Row,Label\na,1,x\n")
     with pytest.raises(ValueError, match=r"p\.csv.*column"):
-        read_coralnet_points(path, LabelSet.from_codes(["x"]))
+        read_point_csv(path, LabelSet.from_codes(["x"]))
 
 
 def test_write_then_read_round_trip(tmp_path, moorea_dir, moorea_labelset):
-    df, _ = read_coralnet_points(moorea_dir / "all_annotations.csv", moorea_labelset)
+    df, _ = read_point_csv(moorea_dir / "all_annotations.csv", moorea_labelset)
     out = tmp_path / "out.csv"
     write_coralnet_points(df.head(50), out)
     assert out.read_text().splitlines()[0] == "Name,Row,Column,Label"
-    again, rejected = read_coralnet_points(out, moorea_labelset)
+    again, rejected = read_point_csv(out, moorea_labelset)
     assert not rejected
     pd.testing.assert_frame_equal(
         again[["image", "row", "column", "label_code", "class_index"]],
@@ -237,5 +236,5 @@ def test_spreadsheet_encodings(tmp_path):
     for encoding in ("utf-8-sig", "cp1252"):
         path = tmp_path / f"{encoding}.csv"
         path.write_bytes("Name,Row,Column,Label\ncaf\u00e9.jpg,1,2,Porit\n".encode(encoding))
-        df, rejected = read_coralnet_points(path, labelset)
+        df, rejected = read_point_csv(path, labelset)
         assert not rejected and df["image"].tolist() == ["caf\u00e9.jpg"]

@@ -86,7 +86,7 @@ def test_cli_cover_from_an_ingested_catalog_matches_the_files(tmp_path: Path) ->
 
     from plas.catalog import load_catalog
     from plas.ingest import ingest_survey
-    from plas.labels.coralnet import points_by_image, read_coralnet_points
+    from plas.labels.coralnet import points_by_image, read_point_csv
     from plas.labels.labelset import read_labelset
     from plas.labels.masks import read_index_mask
     from plas.report.cover import image_cover
@@ -108,7 +108,7 @@ def test_cli_cover_from_an_ingested_catalog_matches_the_files(tmp_path: Path) ->
     stored = pd.read_parquet(out / "cover_per_image.parquet")
 
     labelset = read_labelset(folder / "labelset.csv")
-    frame, _ = read_coralnet_points(folder / "points.csv", labelset)
+    frame, _ = read_point_csv(folder / "points.csv", labelset)
     points = points_by_image(frame)
     masks = {
         name: read_index_mask(folder / "masks" / (Path(name).stem + ".png")) for name in points

@@ -37,7 +37,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         required=True,
         help="dense: the surveys' dense masks; points: their point labels only",
     )
-    parser.add_argument("--out", type=Path, required=True, help="weights file to write (.pt)")
+    parser.add_argument(
+        "--out", required=True, help="weights file to write (.pt): a path or a URL (s3://...)"
+    )
     parser.add_argument(
         "--iterations",
         type=int,

@@ -70,7 +70,9 @@ def _register_propagate(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--batch", type=int, help="images per engine call (default: 1 on a CPU, 8 on a GPU)"
     )
-    parser.add_argument("--weights", type=Path, help="local encoder state dict (default: random)")
+    parser.add_argument(
+        "--weights", help="encoder state dict, a path or a URL (default: seeded random)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="engine seed")
     parser.add_argument(
         "--density", choices=("auto", "fixed"), default="auto",
@@ -214,9 +216,9 @@ def _plan_propagation(
     The point file is read twice: once for its rows, then with the sizes of the images to do,
     which refuses points that fall outside their image (each reported with its line)."""
     from plas.images import ImageError, image_size
-    from plas.labels.coralnet import points_by_image, read_coralnet_points
+    from plas.labels.coralnet import points_by_image, read_point_csv
 
-    table, problems = read_coralnet_points(args.points, labelset)
+    table, problems = read_point_csv(args.points, labelset)
     for rejection in problems:
         report(rejection)
     matched, missing = match_images(dict.fromkeys(table["image"]), images)
@@ -246,7 +248,7 @@ def _plan_propagation(
         except ImageError as error:
             problems.append(Rejection(str(matched[name]), name, None, error.reason))
             report(problems[-1])
-    sized, size_rejections = read_coralnet_points(args.points, labelset, image_sizes=sizes)
+    sized, size_rejections = read_point_csv(args.points, labelset, image_sizes=sizes)
     known = set(problems)
     for rejection in size_rejections:
         if rejection.item in sizes and rejection not in known:
@@ -466,9 +468,9 @@ def run_colorize(args: argparse.Namespace) -> int:
 
 
 def _read_points_by_stem(path: Path, labelset: LabelSet) -> dict[str, Points]:
-    from plas.labels.coralnet import points_by_image, read_coralnet_points
+    from plas.labels.coralnet import points_by_image, read_point_csv
 
-    table, rejections = read_coralnet_points(path, labelset)
+    table, rejections = read_point_csv(path, labelset)
     for rejection in rejections:
         report(rejection)
     return {Path(name).stem: points for name, points in points_by_image(table).items()}

@@ -107,8 +107,7 @@ def _register_benchmark(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument(
         "--weights",
-        type=Path,
-        help="encoder state dict for the PLAS, SSN and "
+        help="encoder state dict (a path or a URL) for the PLAS, SSN and "
         "feature rows (e.g. from plas train-encoder; default: the catalog's)",
     )
     parser.add_argument("--grid-images", type=int, default=3, help="images in the qualitative grid")
@@ -225,7 +224,7 @@ def _register_cover(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _cover(args: argparse.Namespace) -> int:
-    from plas.labels.coralnet import points_by_image, read_coralnet_points
+    from plas.labels.coralnet import points_by_image, read_point_csv
     from plas.labels.labelset import read_labelset
     from plas.labels.masks import read_index_mask
     from plas.report.cover import image_cover, survey_cover, write_cover
@@ -251,7 +250,7 @@ def _cover(args: argparse.Namespace) -> int:
             failed += 1
     points = {}
     if args.points:
-        frame, rejections = read_coralnet_points(args.points, labelset)
+        frame, rejections = read_point_csv(args.points, labelset)
         for rejection in rejections:
             print(f"plas cover: {rejection}", file=sys.stderr)
         failed += len(rejections)
@@ -323,14 +322,14 @@ def _suggest(args: argparse.Namespace) -> int:
     from plas.config import EngineConfig, PropagationConfig
     from plas.engine.features import build_encoder, pixel_features
     from plas.images import ImageError, read_image
-    from plas.labels.coralnet import points_by_image, read_coralnet_points, write_coralnet_points
+    from plas.labels.coralnet import points_by_image, read_point_csv, write_coralnet_points
     from plas.labels.labelset import read_labelset
     from plas.report.figures import plot_disagreement
     from plas.report.suggest import suggest_points, suggestions_frame
     from plas.report.uncertainty import agreement_table
 
     labelset = read_labelset(args.labelset, _labelset_format(args))
-    frame, rejections = read_coralnet_points(args.points, labelset)
+    frame, rejections = read_point_csv(args.points, labelset)
     failed = len(rejections)
     for rejection in rejections:
         print(f"plas suggest-points: {rejection}", file=sys.stderr)

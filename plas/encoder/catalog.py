@@ -23,6 +23,7 @@ from plas.encoder.data import EncoderSample
 from plas.encoder.train import EncoderTrainResult, cached_result, fit_encoder, training_key
 from plas.labels.points import Points
 from plas.segment.catalog_data import _class_names, catalog_version, image_table
+from plas.store.outputs import join, split_file_uri
 
 log = logging.getLogger(__name__)
 
@@ -120,15 +121,12 @@ def encoder_training_key(
     return training_key(images.data_hash, config, _from_random_init(catalog.propagation))
 
 
-def default_weights_path(
+def default_weights_uri(
     catalog: Catalog, survey_ids: Sequence[str] | None, config: EncoderTrainConfig
-) -> Path:
+) -> str:
     """``<storage root>/models/encoder-<labels>-<key>.pt``: one file per distinct training."""
-    root = catalog.storage.root
-    if "://" in root:
-        raise ValueError(f"storage root {root} is not a local folder: give the weights path")
     key = encoder_training_key(catalog, survey_ids, config)
-    return Path(root) / "models" / f"encoder-{config.labels}-{key[:12]}.pt"
+    return join(catalog.storage.root, "models", f"encoder-{config.labels}-{key[:12]}.pt")
 
 
 def train_encoder(
@@ -145,7 +143,7 @@ def train_encoder(
     and settings reads nothing but the tables. Training starts from the engine's seeded random
     initialisation, never from ``propagation.engine.weights`` (which may name ``out`` itself)."""
     survey_ids = training_surveys(catalog, survey_ids)
-    out = Path(out)
+    folder, name = split_file_uri(out)
     images = encoder_images(catalog, survey_ids, config.labels)
     propagation = _from_random_init(catalog.propagation)
     hit = cached_result(out, training_key(images.data_hash, config, propagation))
@@ -159,13 +157,13 @@ def train_encoder(
     return fit_encoder(
         load_samples(images, catalog.storage.root),
         config,
-        out.parent,
+        folder,
         resume,
         propagation=propagation,
         data_hash=images.data_hash,
         description={**catalog_version(catalog), "surveys": survey_ids, "split": "train"},
         class_names=images.class_names,
-        weights_name=out.name,
+        weights_name=name,
         progress=progress,
     )
 

@@ -12,6 +12,8 @@ atomically every ``checkpoint_interval`` iterations and a rerun continues from i
 ``<name>.pt`` is a plain encoder state dict (what ``--weights`` and
 ``propagation.engine.weights`` load) with ``<name>.card.json`` beside it. The card records the
 cache key (data hash, parameters, code version): a call whose key matches returns at once.
+``out_dir`` may be a URL (:class:`~plas.store.outputs.OutputFolder`): each checkpoint is copied
+up as it is written, so a run resumed on another machine continues from the bucket's.
 """
 
 from __future__ import annotations
@@ -41,8 +43,9 @@ from plas.encoder.data import (
 from plas.encoder.ssn import compactness_loss, label_loss, soft_superpixels, ssn_features
 from plas.engine.features import build_encoder
 from plas.engine.grid import Grid, grid_for
-from plas.segment.card import build_card, card_path, file_sha256, write_card
+from plas.segment.card import build_card, card_path, write_card
 from plas.segment.model import atomic_save, autocast, resolve_device, uses_grad_scaler
+from plas.store.outputs import OutputFolder, file_sha256, split_file_uri
 from plas.version import code_version
 
 log = logging.getLogger(__name__)
@@ -66,13 +69,13 @@ class IterationRecord:
 
 @dataclass(frozen=True)
 class EncoderTrainResult:
-    """The trained ``state_dict`` (also in ``weights`` when written), the iterations done, the
+    """The trained ``state_dict`` (also at the URI ``weights`` when written), the iterations done, the
     iteration a resumed run started after (0 = fresh), whether the cache answered, the history
     (empty on a cache hit: it is in the card), the cache key, and the loss on fixed crops
     before and after training."""
 
     state_dict: dict[str, torch.Tensor] = field(repr=False)
-    weights: Path | None
+    weights: str | None
     iterations_completed: int
     resumed_from_iteration: int
     cache_hit: bool
@@ -91,22 +94,27 @@ def training_key(data_hash: str, config: EncoderTrainConfig, propagation: Propag
     return cache_key("encoder", data_hash, _parameters(config, propagation))
 
 
-def cached_result(weights: Path, key: str) -> EncoderTrainResult | None:
-    """The finished training at ``weights`` when its card carries ``key``, else None."""
-    card = card_path(weights)
-    if not (weights.is_file() and card.is_file()):
+def cached_result(weights: str | Path, key: str) -> EncoderTrainResult | None:
+    """The finished training at ``weights`` (a local path or a URL) when its card carries
+    ``key``, else None."""
+    folder, name = split_file_uri(weights)
+    return _cached_result(OutputFolder(folder), name, key)
+
+
+def _cached_result(folder: OutputFolder, name: str, key: str) -> EncoderTrainResult | None:
+    local = folder.fetch(name)
+    card = folder.fetch(card_path(Path(name)).name)
+    if local is None or card is None:
         return None
     recorded = json.loads(card.read_text())
-    if recorded.get("cache_key") != key or recorded.get("checkpoint_sha256") != file_sha256(
-        weights
-    ):
+    if recorded.get("cache_key") != key or recorded.get("checkpoint_sha256") != file_sha256(local):
         return None
-    state = torch.load(weights, map_location="cpu", weights_only=True)
+    state = torch.load(local, map_location="cpu", weights_only=True)
     metrics = recorded["metrics"]
     done = int(metrics["iterations"])
     return EncoderTrainResult(
         state,
-        weights,
+        folder.uri_of(name),
         done,
         done,
         True,
@@ -138,9 +146,9 @@ def fit_encoder(
     """
     data_hash = data_hash or samples_hash(samples)
     key = training_key(data_hash, config, propagation)
-    weights = Path(out_dir) / weights_name if out_dir is not None else None
-    if weights is not None and (hit := cached_result(weights, key)) is not None:
-        progress(f"cache hit: {weights} was trained on the same data with the same settings")
+    folder = OutputFolder(out_dir) if out_dir is not None else None
+    if folder is not None and (hit := _cached_result(folder, weights_name, key)) is not None:
+        progress(f"cache hit: {hit.weights} was trained on the same data with the same settings")
         return hit
     if propagation.engine.feature_mode != "ssn":
         raise ValueError("only the 'ssn' feature mode has an encoder to train")
@@ -148,7 +156,10 @@ def fit_encoder(
     prepared = [rescaled(s, config.scale) for s in samples]
     side = crop_side(prepared, config.crop_size)
     device = resolve_device(config.device)
+    weights = folder.local_path(weights_name) if folder is not None else None
     checkpoint = weights.with_suffix(".last.pt") if weights is not None else None
+    if folder is not None and resume:
+        folder.fetch(checkpoint.name)  # an interrupted run's, from the bucket
 
     encoder = build_encoder(propagation.engine, device)  # eval: batch norm statistics stay fixed
     optimizer = torch.optim.Adam(encoder.parameters(), lr=config.learning_rate)
@@ -202,6 +213,7 @@ def fit_encoder(
                 propagation,
                 data_hash,
             )
+            folder.publish([checkpoint.name])
     final = _monitor_loss(losses, monitor, config.batch_size)
     progress(f"loss on {config.monitor_crops} fixed crops: {initial:.4f} before, {final:.4f} after")
 
@@ -223,8 +235,18 @@ def fit_encoder(
             model=MODEL,
         )
         write_card(weights, {**card, "cache_key": key})
+        # The card last: a run killed between the two leaves no card, so no false cache hit.
+        folder.publish([weights.name, card_path(weights).name])
     return EncoderTrainResult(
-        state, weights, len(history), resumed_from, False, history, key, initial, final
+        state,
+        folder.uri_of(weights_name) if folder is not None else None,
+        len(history),
+        resumed_from,
+        False,
+        history,
+        key,
+        initial,
+        final,
     )
 
 
@@ -285,7 +307,7 @@ def _parameters(config: EncoderTrainConfig, propagation: PropagationConfig) -> d
         ),
         "initial_weights": None
         if start is None
-        else {"path": str(start), "sha256": file_sha256(Path(start))},
+        else {"path": str(start), "sha256": file_sha256(start)},
         "optimizer": "Adam",
     }
 

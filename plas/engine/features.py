@@ -19,6 +19,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 from plas.config import EngineConfig
 from plas.engine.grid import Grid, grid_for
 from plas.labels.points import Points
+from plas.store.outputs import local_file
 
 XYLAB_CHANNELS = 5
 HIDDEN_CHANNELS = 64
@@ -117,7 +118,7 @@ def _conv_bn_relu(in_channels: int, pool: bool = False) -> nn.Sequential:
 
 def build_encoder(config: EngineConfig, device: torch.device | str = "cpu") -> nn.Module:
     """The SSN encoder in eval mode: seeded random initialisation (``config.seed``; the global
-    RNG is left untouched) or the local state dict ``config.weights``."""
+    RNG is left untouched) or the state dict ``config.weights`` (a local path or a URL)."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         encoder = SSNEncoder(config.feature_channels - XYLAB_CHANNELS)
@@ -126,10 +127,12 @@ def build_encoder(config: EngineConfig, device: torch.device | str = "cpu") -> n
     return encoder.to(device).eval()
 
 
-def load_encoder_state(path: Path, encoder: nn.Module) -> dict[str, torch.Tensor]:
+def load_encoder_state(path: str | Path, encoder: nn.Module) -> dict[str, torch.Tensor]:
     """Read a state dict saved plainly, with ``CNN.``-prefixed keys, or inside the authors'
-    ``{'net': {...}}`` wrapper; keys that do not match the encoder raise a ValueError."""
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    ``{'net': {...}}`` wrapper, from a local path or a URL (cached locally by
+    :func:`plas.store.outputs.local_file`); keys that do not match the encoder raise a
+    ValueError."""
+    state = torch.load(local_file(path), map_location="cpu", weights_only=True)
     if isinstance(state, dict) and isinstance(state.get("net"), dict):
         state = state["net"]
     if not isinstance(state, dict):

@@ -42,7 +42,8 @@ def read_point_csv(
     name: str = "",
 ) -> tuple[pd.DataFrame, list[Rejection]]:
     """Points from a CSV whose columns are found by name (CoralNet or plain ``image,row,column,
-    label``). A file without the required columns raises ValueError naming them."""
+    label``). A file without the required columns raises ValueError naming them; bad rows come
+    back as Rejections (file, line, reason) and the rest is kept."""
     where = describe(source, name)
     reader = csv.reader(io.StringIO(read_text(source)))
     header = next(reader, None)
@@ -83,19 +84,6 @@ def read_point_csv(
     return points_frame(
         records(), labelset, source=where, label_map=label_map, image_sizes=image_sizes
     )
-
-
-def read_coralnet_points(
-    path: Source,
-    labelset: LabelSet,
-    *,
-    label_map: LabelMap | None = None,
-    image_sizes: Mapping[str, tuple[int, int]] | None = None,
-    name: str = "",
-) -> tuple[pd.DataFrame, list[Rejection]]:
-    """Read a CoralNet export; columns ``image, row, column, label_code, class_index, annotator,
-    date``. Bad rows come back as Rejections (file, line, reason); the rest is kept."""
-    return read_point_csv(path, labelset, label_map=label_map, image_sizes=image_sizes, name=name)
 
 
 def write_coralnet_points(df: pd.DataFrame, path: str | Path) -> None:

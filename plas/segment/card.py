@@ -3,14 +3,13 @@ it did, so a model found on a disk a year later can still be trusted (or not).""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from plas.store.outputs import join, local_file
+from plas.store.outputs import file_sha256, join, local_file, split_file_uri
 from plas.version import code_version
 
 SEGMENTER = "DeepLabV3Plus (segmentation-models-pytorch)"
@@ -25,15 +24,6 @@ def model_dir(root: str, labels: str, dataset_hash: str) -> str:
 def card_path(checkpoint: Path) -> Path:
     """``best.pt`` -> ``best.card.json``."""
     return checkpoint.with_suffix(".card.json")
-
-
-def file_sha256(path: str | Path) -> str:
-    """SHA-256 of a file, local or at a URL (read through the cache of remote outputs)."""
-    digest = hashlib.sha256()
-    with open(local_file(path), "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def build_card(
@@ -68,4 +58,6 @@ def write_card(checkpoint: Path, card: dict[str, Any]) -> Path:
 
 
 def read_card(checkpoint: str | Path) -> dict[str, Any]:
-    return json.loads(card_path(Path(checkpoint)).read_text())
+    """The card beside ``checkpoint`` (a local path or a URL)."""
+    folder, name = split_file_uri(checkpoint)
+    return json.loads(local_file(join(folder, card_path(Path(name)).name)).read_text())

@@ -18,10 +18,10 @@ import pandas as pd
 
 from plas.cache_keys import stable_hash
 from plas.catalog import Catalog, Survey, assign_splits, split_keys
-from plas.segment.card import file_sha256
 from plas.segment.data import PointMask, Sample
 from plas.segment.evaluate import GroundTruth
 from plas.segment.train import SegmentationData
+from plas.store.outputs import file_sha256
 
 TrainLabels = Literal["propagated", "ground_truth"]
 

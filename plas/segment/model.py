@@ -59,7 +59,7 @@ def load_starting_weights(model: torch.nn.Module, config: TrainConfig) -> None:
 def pretrained_source(config: TrainConfig) -> dict[str, Any] | None:
     """Where the encoder's starting weights came from, for the checkpoint and model card."""
     if config.encoder_weights is not None:
-        from plas.segment.card import file_sha256
+        from plas.store.outputs import file_sha256
 
         path = Path(config.encoder_weights)
         return {"file": str(path), "sha256": file_sha256(path)}

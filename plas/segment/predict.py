@@ -167,9 +167,9 @@ def predict_survey(
 
     from plas.images import ImageError, read_image
     from plas.quarantine import Rejection
-    from plas.segment.card import file_sha256
     from plas.segment.model import load_segmenter, resolve_device
     from plas.store.masks import MaskStore, labelset_attrs
+    from plas.store.outputs import file_sha256
     from plas.store.parquet import read_images, read_labelset
 
     started = time.perf_counter()

@@ -50,7 +50,7 @@ def read_weights() -> dict[str, torch.Tensor]:
 @cache
 def source() -> dict[str, Any]:
     """What the model card records: package, version, file and its SHA-256."""
-    from plas.segment.card import file_sha256
+    from plas.store.outputs import file_sha256
 
     path = weights_path()
     return {

@@ -12,6 +12,7 @@ again only when the remote copy differs from the cached one (size and ETag or mt
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -115,16 +116,34 @@ class OutputFolder:
         path.write_text(json.dumps(identity))
 
 
+def split_file_uri(uri: str | Path) -> tuple[str, str]:
+    """``(folder URI, file name)`` of a file's local path or URL."""
+    text = str(uri)
+    if is_remote(text):
+        folder, _, name = text.rpartition("/")
+        return folder, name
+    path = Path(text.removeprefix("file://")).expanduser()
+    return str(path.parent), path.name
+
+
 def local_file(uri: str | Path) -> Path:
     """A local path for reading ``uri`` (a remote file is cached by :class:`OutputFolder`)."""
-    text = str(uri)
-    if not is_remote(text):
-        return Path(text.removeprefix("file://")).expanduser()
-    folder, _, name = text.rpartition("/")
+    if not is_remote(uri):
+        return Path(str(uri).removeprefix("file://")).expanduser()
+    folder, name = split_file_uri(uri)
     path = OutputFolder(folder).fetch(name)
     if path is None:
-        raise FileNotFoundError(text)
+        raise FileNotFoundError(str(uri))
     return path
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file, local or at a URL (a remote one is read through the local cache)."""
+    digest = hashlib.sha256()
+    with open(local_file(path), "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def _identity(info: dict[str, Any]) -> dict[str, Any]:
