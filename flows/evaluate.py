@@ -6,6 +6,7 @@ run that did not retrain does not re-score.
 
 from __future__ import annotations
 
+import itertools
 from typing import Any
 
 from prefect import flow, task
@@ -131,15 +132,10 @@ def score_propagation_task(catalog: Catalog, survey: str) -> ScoreSummary | None
     from plas.store.parquet import read_images, read_labelset
 
     root = catalog.storage.root
-    store = MaskStore(root)
-    ids = [
-        i
-        for i in read_images(root, survey)["image_id"]
-        if store.has(survey, i) and store.has(survey, i, kind="ground_truth")
-    ]
-    if not ids:
+    pairs = MaskStore(root).scored_pairs(survey, read_images(root, survey)["image_id"])
+    first = next(pairs, None)
+    if first is None:
         return None
-    pairs = ((store.read(survey, i)[0], store.read(survey, i, kind="ground_truth")[0]) for i in ids)
     names = read_labelset(root, survey).names
-    matrix, images = pooled_confusion(pairs, len(names))
+    matrix, images = pooled_confusion(itertools.chain([first], pairs), len(names))
     return ScoreSummary(**evaluation_from_confusion(matrix, images, names, "dense masks").summary())

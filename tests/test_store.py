@@ -83,6 +83,30 @@ def test_half_written_mask_is_never_read(tmp_path):
     assert store.has("reef", image_id(1))
 
 
+def test_rewrites_replace_or_drop_the_agreement_and_pairs_skip_incomplete_masks(tmp_path):
+    store = MaskStore(tmp_path)
+    mask, agreement = random_mask(2, (12, 16))
+    store.write("reef", image_id(2), mask, agreement, {})
+    assert store.read("reef", image_id(2), agreement=False)[1] is None
+    store.write("reef", image_id(2), mask, None, {})  # a rewrite without agreement drops it
+    assert store.read("reef", image_id(2))[1] is None
+    assert "agreement" not in zarr.open_group(str(tmp_path / "masks.zarr"))[
+        f"propagated/reef/{image_id(2)}"
+    ]
+    other, _ = random_mask(3, (12, 16))
+    store.write("reef", image_id(2), other, agreement, {})
+    got, got_agreement = store.read("reef", image_id(2))
+    assert np.array_equal(got, other) and np.array_equal(got_agreement, agreement)
+
+    truth, _ = random_mask(4, (12, 16))
+    for seed in (2, 3):
+        store.write("reef", image_id(seed), truth, None, {}, kind="ground_truth")
+    # image 3 has ground truth only, image 5 nothing: only image 2 is a pair.
+    pairs = list(store.scored_pairs("reef", [image_id(s) for s in (2, 3, 5)]))
+    assert len(pairs) == 1
+    assert np.array_equal(pairs[0][0], other) and np.array_equal(pairs[0][1], truth)
+
+
 def _write_one(root: str, seed: int) -> str:
     mask, agreement = random_mask(seed, (40 + seed % 5 * 7, 60 + seed % 3 * 11))
     return MaskStore(root).write(

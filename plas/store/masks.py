@@ -36,7 +36,7 @@ import datetime as dt
 import json
 import re
 import uuid
-from collections.abc import Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path, PurePath
 from typing import Any
 
@@ -125,9 +125,11 @@ class MaskStore:
             self.index_uri = f"{text}/{CATALOG_DIR}/mask_index"
         self.root_uri = text
         self._group: zarr.Group | None = None
+        # Survey groups this instance has already made sure of (a write need not reopen them).
+        self._surveys_ready: set[tuple[str, str, str]] = set()
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "_group": None}
+        return {**self.__dict__, "_group": None, "_surveys_ready": set()}
 
     def __repr__(self) -> str:
         return f"MaskStore({self.root_uri!r})"
@@ -182,34 +184,48 @@ class MaskStore:
             "has_agreement": agreement is not None,
         }
         self._ensure_survey_group(kind, survey, user.get("labelset"))
-        image_group = self._require_group(location)
-        if image_group.attrs.get("complete") is not False:
+        # Each zarr call here waits on zarr's I/O loop (about 5 ms), so a new image's group is
+        # created already marked incomplete and its arrays are created with their data.
+        image_group, created = self._open_or_create_incomplete(location)
+        if not created:
             if image_group.attrs.get("complete") is True:
                 # A rewrite: until it completes, the index must not name the old mask's key,
                 # or a run after a crash here would skip an incomplete image.
                 self._write_index_row(
                     kind, survey, image_id, location, {**meta, "cache_key": None}, written_at
                 )
-            image_group.update_attributes({"complete": False})
+            if image_group.attrs.get("complete") is not False:
+                image_group.update_attributes({"complete": False})
+            if agreement is None and "agreement" in image_group:
+                del image_group["agreement"]
         arrays = {"mask": (mask, IGNORE)}
         if agreement is not None:
             arrays["agreement"] = (agreement, 0)
-        elif "agreement" in image_group:
-            del image_group["agreement"]
         for name, (data, fill) in arrays.items():
-            array = image_group.create_array(
+            image_group.create_array(
                 name,
-                shape=data.shape,
-                dtype="uint8",
+                data=data,
                 chunks=data.shape,
                 fill_value=fill,
                 dimension_names=("y", "x"),
                 overwrite=True,
             )
-            array[...] = data
         image_group.attrs.put({**meta, "complete": True})
         self._write_index_row(kind, survey, image_id, location, meta, dt.datetime.now(dt.UTC))
         return location
+
+    def _open_or_create_incomplete(self, path: str) -> tuple[zarr.Group, bool]:
+        """The image group at ``path`` and whether this call created it (marked incomplete)."""
+        try:
+            node = self.group[path]
+        except KeyError:
+            try:
+                return self.group.create_group(path, attributes={"complete": False}), True
+            except ContainsGroupError:  # another writer created it a moment ago
+                node = self.group[path]
+        if not isinstance(node, zarr.Group):
+            raise ValueError(f"{self.zarr_uri}/{path} is an array, not an image group")
+        return node, False
 
     def _require_group(self, path: str) -> zarr.Group:
         """Open or create a group; another process creating it at the same moment is fine."""
@@ -232,9 +248,13 @@ class MaskStore:
         )
 
     def _ensure_survey_group(self, kind: str, survey: str, labelset: Any) -> None:
+        ready = (kind, survey, json.dumps(labelset, sort_keys=True))
+        if ready in self._surveys_ready:
+            return
         group = self._require_group(f"{kind}/{survey}")
         if labelset is not None and group.attrs.get("labelset") != labelset:
             group.update_attributes({"labelset": labelset})
+        self._surveys_ready.add(ready)
 
     def _write_index_row(
         self, kind: str, survey: str, image_id: str, location: str, meta: dict, written_at
@@ -276,9 +296,10 @@ class MaskStore:
         return self._image_group(survey, image_id, kind) is not None
 
     def read(
-        self, survey: str, image_id: str, *, kind: str = "propagated"
+        self, survey: str, image_id: str, *, kind: str = "propagated", agreement: bool = True
     ) -> tuple[np.ndarray, np.ndarray | None]:
-        """(mask uint8 [H, W], agreement uint8 [H, W] or None); KeyError when not complete."""
+        """(mask uint8 [H, W], agreement uint8 [H, W] or None: also None when not asked for);
+        KeyError when not complete."""
         group = self._image_group(survey, image_id, kind)
         if group is None:
             raise KeyError(
@@ -286,8 +307,23 @@ class MaskStore:
                 f"in {self.zarr_uri}"
             )
         mask = np.asarray(group["mask"][...])
-        agreement = np.asarray(group["agreement"][...]) if "agreement" in group else None
-        return mask, agreement
+        stored = group.attrs.get("has_agreement")
+        if agreement and (stored is True or (stored is None and "agreement" in group)):
+            return mask, np.asarray(group["agreement"][...])
+        return mask, None
+
+    def scored_pairs(
+        self, survey: str, image_ids: Iterable[str]
+    ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """(propagated mask, ground-truth mask) of each image that has both complete, one pair
+        in memory at a time."""
+        for image_id in image_ids:
+            try:
+                propagated, _ = self.read(survey, image_id, agreement=False)
+                truth, _ = self.read(survey, image_id, kind="ground_truth", agreement=False)
+            except KeyError:
+                continue
+            yield propagated, truth
 
     def attrs(self, survey: str, image_id: str, *, kind: str = "propagated") -> dict[str, Any]:
         group = self._image_group(survey, image_id, kind)
