@@ -44,7 +44,7 @@ from plas.images import list_images, read_image
 from plas.labels.labelset import read_labelset
 from plas.labels.masks import read_index_mask, sample_points
 from plas.labels.points import Points
-from plas.metrics import confusion_matrix, scores
+from plas.metrics import pooled_confusion, scores
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reference_runs import ReferenceRun, run_official, run_revision, write_tiles  # noqa: E402
@@ -152,11 +152,9 @@ def run_method(config: PropagationConfig, tiles: list[Tile], device: str, batch:
     return Measured(elapsed / n, cpu / n, system / n, faults / n, features / total, masks)
 
 
-def pooled_confusion(masks: list[np.ndarray], tiles: list[Tile], num_classes: int) -> np.ndarray:
-    pooled = np.zeros((num_classes, num_classes + 1), np.int64)
-    for mask, tile in zip(masks, tiles, strict=True):
-        pooled += confusion_matrix(mask, tile.mask, num_classes)
-    return pooled
+def tiles_confusion(masks: list[np.ndarray], tiles: list[Tile], num_classes: int) -> np.ndarray:
+    """The confusion matrix of ``masks`` against the tiles' dense masks, pooled."""
+    return pooled_confusion(zip(masks, (t.mask for t in tiles), strict=True), num_classes)[0]
 
 
 def agreement(masks: list[np.ndarray], reference: list[np.ndarray]) -> float:
@@ -269,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
         method = METHODS[key]
         measured = run_method(method.config(args), tiles, args.device, args.batch)
         current[key] = measured.masks
-        pooled = pooled_confusion(measured.masks, tiles, len(labelset))
+        pooled = tiles_confusion(measured.masks, tiles, len(labelset))
         row(method.label.format(max_side=args.max_side), len(tiles), measured, pooled)
     if args.compare or args.official:
         folder = write_tiles(
@@ -280,13 +278,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.compare:
         plain = [m for m in methods if m in ("single", "ensemble")]
         for key, run in zip(plain, run_revision(args.compare, folder, plain, args.batch)):
-            pooled = pooled_confusion(run.masks, tiles, len(labelset))
+            pooled = tiles_confusion(run.masks, tiles, len(labelset))
             row(f"{METHODS[key].label} at {args.compare}", len(tiles), _measured(run), pooled,
                 current[key])  # fmt: skip
     if args.official:
         run = run_official(args.official, folder, args.official_tiles)
         some = tiles[: args.official_tiles]
-        pooled = pooled_confusion(run.masks, some, len(labelset))
+        pooled = tiles_confusion(run.masks, some, len(labelset))
         row("authors' code, ensemble", len(some), _measured(run), pooled)
     return 0
 

@@ -6,7 +6,6 @@ run that did not retrain does not re-score.
 
 from __future__ import annotations
 
-import itertools
 from typing import Any
 
 from prefect import flow, task
@@ -126,16 +125,19 @@ def _score_key(context: Any, parameters: dict[str, Any]) -> str:
 )
 def score_propagation_task(catalog: Catalog, survey: str) -> ScoreSummary | None:
     """Stage One accuracy: propagated masks against the survey's dense ground truth, pooled;
-    None when the survey has no dense masks."""
-    from plas.segment.evaluate import evaluation_from_confusion, pooled_confusion
-    from plas.store.masks import MaskStore
+    None when the survey has no dense masks. The masks are read on the workers, a share each."""
+    from plas.segment.evaluate import evaluation_from_confusion
+    from plas.stage_one import stored_mask_confusion
     from plas.store.parquet import read_images, read_labelset
 
     root = catalog.storage.root
-    pairs = MaskStore(root).scored_pairs(survey, read_images(root, survey)["image_id"])
-    first = next(pairs, None)
-    if first is None:
-        return None
     names = read_labelset(root, survey).names
-    matrix, images = pooled_confusion(itertools.chain([first], pairs), len(names))
+    ids = list(read_images(root, survey)["image_id"])
+    slots = runtime.worker_slots()
+    shares = [(root, survey, ids[start::slots], len(names)) for start in range(slots)]
+    parts = runtime.run_on_cluster(stored_mask_confusion, shares)
+    images = sum(count for _, count in parts)
+    if images == 0:
+        return None
+    matrix = sum(matrix for matrix, _ in parts)
     return ScoreSummary(**evaluation_from_confusion(matrix, images, names, "dense masks").summary())

@@ -12,6 +12,7 @@ from prefect.cache_policies import NO_CACHE
 from pydantic import BaseModel, Field
 
 from plas.catalog import Catalog, load_catalog
+from plas_flows import runtime
 from plas_flows.params import SurveyParams
 from plas_flows.retry import transient_retries
 
@@ -41,7 +42,8 @@ class IngestSummary(BaseModel):
 def ingest_task(catalog: Catalog, survey_id: str) -> IngestSummary:
     from plas.ingest import ingest_survey as ingest
 
-    report = ingest(catalog, survey_id)
+    # On a worker when a cluster is open: the tables it builds grow with the survey.
+    (report,) = runtime.run_on_cluster(ingest, [(catalog, survey_id)])
     return IngestSummary.model_validate({**vars(report), "summary": report.summary()})
 
 

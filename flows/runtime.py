@@ -16,11 +16,11 @@ from __future__ import annotations
 import importlib.util
 import logging
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from distributed import Client
 
@@ -28,6 +28,7 @@ from plas.cache_keys import stable_hash
 from plas.store.outputs import is_remote
 
 SCHEDULER_ENV = "PLAS_DASK_SCHEDULER"
+T = TypeVar("T")
 RESULT_STORAGE_ENV = "PLAS_RESULT_STORAGE"
 GPU_RESOURCE = "GPU"
 
@@ -146,10 +147,24 @@ def gpu_resources(client: Client) -> dict[str, float] | None:
     return {GPU_RESOURCE: 1} if has_gpu else None
 
 
-def worker_slots(client: Client) -> int:
-    """How many Dask tasks the cluster runs at once (threads over all workers)."""
+def worker_slots(client: Client | None = None) -> int:
+    """How many Dask tasks the open cluster runs at once (threads over all workers); 1 when no
+    cluster is open."""
+    client = client or active_client()
+    if client is None:
+        return 1
     workers = client.scheduler_info(n_workers=-1).get("workers", {})
     return max(1, sum(int(info.get("nthreads", 1)) for info in workers.values()))
+
+
+def run_on_cluster(function: Callable[..., T], calls: Sequence[tuple[Any, ...]]) -> list[T]:
+    """``function(*args)`` for each ``args`` in ``calls``, on the open cluster's workers, so the
+    flow process holds only the results and its memory stays that of a thin orchestrator however
+    large the survey; in this process, one after another, when no cluster is open."""
+    client = active_client()
+    if client is None:
+        return [function(*args) for args in calls]
+    return client.gather([client.submit(function, *args, pure=False) for args in calls])
 
 
 def result_storage_location(storage_root: str) -> str:

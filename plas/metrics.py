@@ -7,6 +7,7 @@ classes, which inflates mIoU.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +39,19 @@ def confusion_matrix(
     return np.bincount(gt_flat * width + pred_flat, minlength=num_classes * width).reshape(
         num_classes, width
     )
+
+
+def pooled_confusion(
+    pairs: Iterable[tuple[np.ndarray, np.ndarray]], num_classes: int
+) -> tuple[np.ndarray, int]:
+    """Sum of :func:`confusion_matrix` over (prediction, truth) pairs, and how many pairs there
+    were (a zero matrix for none)."""
+    total = np.zeros((num_classes, num_classes + 1), np.int64)
+    count = 0
+    for prediction, truth in pairs:
+        total += confusion_matrix(prediction, truth, num_classes)
+        count += 1
+    return total, count
 
 
 @dataclass(frozen=True)

@@ -112,6 +112,17 @@ def survey_jobs(catalog: Catalog, survey: str) -> list[ImageJob]:
     return jobs
 
 
+def stored_mask_confusion(
+    root: str, survey: str, image_ids: Sequence[str], num_classes: int
+) -> tuple[np.ndarray, int]:
+    """Stage One's accuracy on ``image_ids``: the confusion matrix of their stored propagated
+    masks against their dense ground truth, pooled, and how many of them had both."""
+    from plas.metrics import pooled_confusion
+    from plas.store.masks import MaskStore
+
+    return pooled_confusion(MaskStore(root).scored_pairs(survey, image_ids), num_classes)
+
+
 def survey_evidence_key(jobs: Sequence[ImageJob]) -> str:
     """What the survey classifier is fitted from: every image and its points (the job keys)."""
     return cache_key("survey-classifier", sorted(job.key for job in jobs))

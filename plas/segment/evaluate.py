@@ -16,7 +16,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from plas.metrics import Scores, confusion_matrix, scores
+from plas.metrics import Scores, pooled_confusion, scores
 from plas.segment.data import Sample, load_pair
 from plas.segment.model import load_segmenter, resolve_device
 from plas.segment.predict import InferenceSettings, predict_image
@@ -52,21 +52,6 @@ class EvaluationResult:
         }
 
 
-def pooled_confusion(
-    pairs: Iterable[tuple[np.ndarray, np.ndarray]], num_classes: int
-) -> tuple[np.ndarray, int]:
-    """Sum of per-image confusion matrices over (prediction, truth) pairs, and the image count."""
-    total: np.ndarray | None = None
-    count = 0
-    for prediction, truth in pairs:
-        matrix = confusion_matrix(prediction, truth, num_classes)
-        total = matrix if total is None else total + matrix
-        count += 1
-    if total is None:
-        raise ValueError("no images to evaluate")
-    return total, count
-
-
 def evaluation_from_confusion(
     matrix: np.ndarray, images: int, class_names: Sequence[str], ground_truth: GroundTruth
 ) -> EvaluationResult:
@@ -100,6 +85,8 @@ def evaluate_model(
 ) -> EvaluationResult:
     """Scores of an in-memory model over ``samples`` (used for validation while training)."""
     matrix, images = pooled_confusion(predicted_pairs(model, samples, settings), len(class_names))
+    if images == 0:
+        raise ValueError("no images to evaluate")
     return evaluation_from_confusion(matrix, images, class_names, ground_truth)
 
 
