@@ -114,7 +114,9 @@ def _register_benchmark(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--grid-points", type=int, help="points count shown in the grid (default: the largest)"
     )
-    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument(
+        "--out", required=True, help="output folder: a path or a URL (s3://bucket/...)"
+    )
     parser.set_defaults(handler=_benchmark)
 
 
@@ -127,6 +129,7 @@ def _benchmark(args: argparse.Namespace) -> int:
         table_markdown,
         write_benchmark,
     )
+    from plas.store.outputs import join
 
     if args.catalog is not None:
         catalog = load_catalog(args.catalog)
@@ -180,7 +183,7 @@ def _benchmark(args: argparse.Namespace) -> int:
             grid_points=args.grid_points,
             progress=lambda line: print(f"  {line}", file=sys.stderr),
         )
-        out = args.out if len(survey_ids) == 1 else args.out / survey_id
+        out = args.out if len(survey_ids) == 1 else join(args.out, survey_id)
         paths = write_benchmark(result, out)
         print(table_markdown(result.table, result.labelset))
         print("wrote " + ", ".join(paths.values()), file=sys.stderr)
