@@ -518,9 +518,7 @@ def load_moorea(
     from plas.labels.coralnet import points_by_image, read_point_csv
 
     labelset = read_labelset(folder / "labelset.csv", "coralnet").without(["Off"])
-    table, _ = read_point_csv(
-        folder / "all_annotations.csv", labelset, label_map={"Off": None}
-    )
+    table, _ = read_point_csv(folder / "all_annotations.csv", labelset, label_map={"Off": None})
     result = []
     for name, points in sorted(points_by_image(table).items())[:limit]:
         image = read_image(folder / "images" / name)

@@ -108,7 +108,6 @@ def s3_bucket(tmp_path_factory, monkeypatch_module):
     import uuid
 
     import fsspec
-
     from s3fs import S3FileSystem
 
     # fsspec caches one client per set of arguments, and the endpoint comes from the

@@ -90,9 +90,10 @@ def test_rewrites_replace_or_drop_the_agreement_and_pairs_skip_incomplete_masks(
     assert store.read("reef", image_id(2), agreement=False)[1] is None
     store.write("reef", image_id(2), mask, None, {})  # a rewrite without agreement drops it
     assert store.read("reef", image_id(2))[1] is None
-    assert "agreement" not in zarr.open_group(str(tmp_path / "masks.zarr"))[
-        f"propagated/reef/{image_id(2)}"
-    ]
+    assert (
+        "agreement"
+        not in zarr.open_group(str(tmp_path / "masks.zarr"))[f"propagated/reef/{image_id(2)}"]
+    )
     other, _ = random_mask(3, (12, 16))
     store.write("reef", image_id(2), other, agreement, {})
     got, got_agreement = store.read("reef", image_id(2))
