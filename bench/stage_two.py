@@ -19,10 +19,19 @@ a Stage Two change trains only. Every row
 is trained with each of ``--seeds`` (a training seed: init of the decoder, crops, order) in a
 child process of its own, which reports its peak resident memory; the table gives the mean over
 seeds and, in brackets, the lowest and highest. The last epoch's model is scored, so nothing is
-selected on the reported photos. The paper's ratio (UCSD Mosaics): 58.81 / 62.86 mIoU = 94 %;
-its Eilat result for PLAS masks (23 training photos, 500 epochs, a GPU): mIoU 58.33.
+selected on the reported photos.
+
+With ``--folds K`` every row is cross-validated by source photo instead: the photos are dealt
+into K groups, each validated once by a model trained on the others (with 4 folds and the
+default split seed, fold 0 is the split above), and one table per row gives each fold's scores
+and their mean and spread; ``--fold`` runs some of the folds only (a later call with every fold
+and ``--resume`` only scores the finished runs again and prints the whole table).
+
+The paper's ratio (UCSD Mosaics): 58.81 / 62.86 mIoU = 94 %; its Eilat result for PLAS masks
+(23 training photos, 500 epochs, a GPU): mIoU 58.33.
 
     .venv/bin/python bench/stage_two.py [--epochs N] [--rows a,b,a0] [--seeds 0,1] ...
+    .venv/bin/python bench/stage_two.py --rows a --seeds 0 --folds 4 [--fold 0,1] ...
 """
 
 from __future__ import annotations
@@ -50,7 +59,13 @@ from plas.config import EngineConfig, PropagationConfig, TrainConfig  # noqa: E4
 from plas.labels.labelset import read_labelset  # noqa: E402
 from plas.labels.masks import read_index_mask, sample_points  # noqa: E402
 from plas.metrics import confusion_matrix, scores  # noqa: E402
-from plas.segment.data import Sample, folder_samples, load_image, split_by_group  # noqa: E402
+from plas.segment.data import (  # noqa: E402
+    Sample,
+    folder_samples,
+    group_folds,
+    load_image,
+    split_by_group,
+)
 from plas.segment.evaluate import evaluate_segmenter  # noqa: E402
 from plas.segment.train import SegmentationData, train_segmenter  # noqa: E402
 from plas.version import source_digest  # noqa: E402
@@ -113,6 +128,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="share of source photos held out (0.25 = 3 of 12)",
     )
     parser.add_argument("--split-seed", type=int, default=0)
+    parser.add_argument(
+        "--folds",
+        type=int,
+        help="cross-validate by source photo over this many folds (4 = 3 photos each) instead "
+        "of the one split by --validation-fraction",
+    )
+    parser.add_argument(
+        "--fold",
+        help="with --folds: run only these folds, 0-based and comma-separated (default: all)",
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
@@ -129,19 +154,43 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help='other TrainConfig fields for every row, as JSON (e.g. \'{"schedule": "constant"}\')',
     )
     parser.add_argument("--resume", action="store_true", help="continue runs left unfinished")
-    parser.add_argument("--child", nargs=2, metavar=("ROW", "SEED"), help=argparse.SUPPRESS)
+    parser.add_argument("--child", nargs=3, metavar=("ROW", "SEED", "FOLD"), help=argparse.SUPPRESS)
     return parser.parse_args(argv)
 
 
-def splits(args: argparse.Namespace) -> tuple[list[Sample], list[Sample], tuple[str, ...]]:
+def splits(args: argparse.Namespace) -> tuple[list[tuple[list[Sample], list[Sample]]], tuple]:
+    """The (train, validation) pairs to run (one without --folds) and the class names."""
     samples, rejections = folder_samples(args.data / "images", args.data / "labels")
     for rejection in rejections:
         print(f"skipped: {rejection}")
     names = read_labelset(args.data / "legend.txt", "index_names").names
-    train, validation = split_by_group(
-        samples, validation_fraction=args.validation_fraction, seed=args.split_seed
+    if args.folds is None:
+        pairs = [
+            split_by_group(
+                samples, validation_fraction=args.validation_fraction, seed=args.split_seed
+            )
+        ]
+    else:
+        pairs = group_folds(samples, args.folds, seed=args.split_seed)
+    return pairs, tuple(names)
+
+
+def fold_numbers(args: argparse.Namespace) -> list[int]:
+    """The folds this invocation runs; [0] stands for the one split without --folds."""
+    if args.folds is None:
+        if args.fold is not None:
+            raise SystemExit("--fold needs --folds")
+        return [0]
+    chosen = (
+        list(range(args.folds)) if args.fold is None else [int(f) for f in args.fold.split(",")]
     )
-    return train, validation, tuple(names)
+    if not set(chosen) <= set(range(args.folds)):
+        raise SystemExit(f"--fold {args.fold}: folds are 0 to {args.folds - 1}")
+    return chosen
+
+
+def run_name(args: argparse.Namespace, name: str, seed: int, fold: int) -> str:
+    return f"{name}-seed{seed}" + ("" if args.folds is None else f"-fold{fold}of{args.folds}")
 
 
 def mask_dir(args: argparse.Namespace, labels: str) -> Path:
@@ -217,14 +266,15 @@ def train_config(args: argparse.Namespace, row: Row, seed: int) -> TrainConfig:
     )
 
 
-def run_child(args: argparse.Namespace, name: str, seed: int) -> dict:
+def run_child(args: argparse.Namespace, name: str, seed: int, fold: int) -> dict:
     """One training and its score, in this (child) process; writes and returns result.json."""
     row = ROWS[name]
-    train, validation, class_names = splits(args)
+    pairs, class_names = splits(args)
+    train, validation = pairs[fold]
     if row.labels != "dense":
         folder = mask_dir(args, row.labels)
         train = [Sample(s.name, s.image, str(folder / s.name), s.group) for s in train]
-    run_dir = args.out / "runs" / f"{name}-seed{seed}"
+    run_dir = args.out / "runs" / run_name(args, name, seed, fold)
     data = SegmentationData(
         train, validation, class_names, {"dataset": "EilatMixx", "labels": row.labels}
     )
@@ -235,6 +285,9 @@ def run_child(args: argparse.Namespace, name: str, seed: int) -> dict:
     summary = {
         "row": name,
         "seed": seed,
+        "fold": fold,
+        "validation_photos": sorted({s.group for s in validation}),
+        "validation_tiles": len(validation),
         **evaluation.scores.as_percent(),
         "seconds_per_epoch": float(np.mean([r.seconds for r in result.history])),
         "curve": [100 * r.miou for r in result.history],
@@ -263,18 +316,24 @@ def main(argv: list[str] | None = None) -> int:
 
         torch.set_num_threads(args.threads)
     if args.child:
-        run_child(args, args.child[0], int(args.child[1]))
+        run_child(args, args.child[0], int(args.child[1]), int(args.child[2]))
         return 0
     names = args.rows.split(",")
     unknown = sorted(set(names) - set(ROWS))
     if unknown:
         raise SystemExit(f"unknown rows {unknown}; choose from {list(ROWS)}")
     seeds = [int(s) for s in args.seeds.split(",")]
-    train, validation, class_names = splits(args)
-    print(
-        f"{len(train)} training tiles, {len(validation)} validation tiles; validation photos: "
-        f"{sorted({s.group for s in validation})}"
-    )
+    folds = fold_numbers(args)
+    pairs, class_names = splits(args)
+    for fold in folds:
+        train, validation = pairs[fold]
+        print(
+            ("" if args.folds is None else f"fold {fold}: ")
+            + f"{len(train)} training tiles, {len(validation)} validation tiles; validation "
+            f"photos: {sorted({s.group for s in validation})}"
+        )
+    # Every fold's training tiles, each once: masks are cached per tile.
+    train = list({s.name: s for fold in folds for s in pairs[fold][0]}.values())
     for labels in sorted({ROWS[n].labels for n in names} - {"dense"}):
         quality = label_quality(train, make_masks(train, args, labels), len(class_names))
         print(
@@ -285,24 +344,40 @@ def main(argv: list[str] | None = None) -> int:
 
     results: dict[str, list[dict]] = {}
     for name in names:
-        for seed in seeds:
-            print(f"row {name} ({ROWS[name].describe()}), seed {seed}", flush=True)
-            child = [*(argv if argv is not None else sys.argv[1:]), "--child", name, str(seed)]
-            subprocess.run([sys.executable, __file__, *child], check=True)
-            result_path = args.out / "runs" / f"{name}-seed{seed}" / "result.json"
-            results.setdefault(name, []).append(json.loads(result_path.read_text()))
-    print_table(args, results, len(validation))
+        for fold in folds:
+            for seed in seeds:
+                print(
+                    f"row {name} ({ROWS[name].describe()}), seed {seed}"
+                    + ("" if args.folds is None else f", fold {fold} of {args.folds}"),
+                    flush=True,
+                )
+                child = [*(argv if argv is not None else sys.argv[1:])]
+                child += ["--child", name, str(seed), str(fold)]
+                subprocess.run([sys.executable, __file__, *child], check=True)
+                result_path = args.out / "runs" / run_name(args, name, seed, fold) / "result.json"
+                results.setdefault(name, []).append(json.loads(result_path.read_text()))
+    print_table(args, results, sorted({len(pairs[f][1]) for f in folds}))
+    if args.folds is not None:
+        for name, runs in results.items():
+            print_folds(args, name, runs)
     return 0
 
 
-def print_table(args: argparse.Namespace, results: dict[str, list[dict]], tiles: int) -> None:
+def print_table(args: argparse.Namespace, results: dict[str, list[dict]], tiles: list[int]) -> None:
     print()
     print(
         f"Stage Two on EilatMixx: {args.encoder}, {args.epochs} epochs, scale {args.scale}, "
         f"crop {args.crop}, {args.crops_per_image} crops/image, batch {args.batch_size}, "
         f"pretrained encoders frozen for {args.encoder_frozen_epochs} epochs, "
-        f"device {args.device}, seeds {args.seeds}; scored on the dense masks of {tiles} "
-        "validation tiles; mean over seeds (lowest-highest)"
+        f"device {args.device}, seeds {args.seeds}; scored on the dense masks of "
+        f"{' or '.join(map(str, tiles))} validation tiles; "
+        + (
+            "mean over seeds (lowest-highest)"
+            if args.folds is None
+            else f"{args.folds}-fold cross-validation by photo, folds "
+            f"{','.join(map(str, fold_numbers(args)))}: mean over folds and seeds "
+            "(lowest-highest)"
+        )
         + (f"; settings {json.dumps(args.train_settings)}" if args.train_settings else "")
     )
     print("| row | labels, encoder init | PA | mPA | mIoU | mIoU / (a) | s/epoch | peak MiB |")
@@ -322,6 +397,39 @@ def print_table(args: argparse.Namespace, results: dict[str, list[dict]], tiles:
         curve = np.mean([r["curve"] for r in runs], axis=0)
         print(f"  {name}: " + " ".join(f"{v:.1f}" for v in curve))
     print("paper: mIoU ratio PLAS / dense 94 % (UCSD Mosaics); Eilat PLAS masks mIoU 58.33")
+
+
+def print_folds(args: argparse.Namespace, name: str, runs: list[dict]) -> None:
+    """One row's cross-validation: each fold's scores (mean over seeds), then the mean over
+    folds with its standard deviation and range."""
+    print(f"\nrow {name} ({ROWS[name].describe()}), {args.folds}-fold cross-validation by photo")
+    print("| fold | validation photos | tiles | PA | mPA | mIoU | s/epoch |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
+    by_fold: dict[int, list[dict]] = {}
+    for run in runs:
+        by_fold.setdefault(run["fold"], []).append(run)
+    means = {
+        key: [np.mean([r[key] for r in fold_runs]) for fold_runs in by_fold.values()]
+        for key in ("PA", "mPA", "mIoU", "seconds_per_epoch")
+    }
+    for index, (fold, fold_runs) in enumerate(by_fold.items()):
+        print(
+            f"| {fold} | {', '.join(fold_runs[0]['validation_photos'])} "
+            f"| {fold_runs[0]['validation_tiles']} "
+            + " ".join(f"| {means[key][index]:.2f}" for key in ("PA", "mPA", "mIoU"))
+            + f" | {means['seconds_per_epoch'][index]:.1f} |"
+        )
+    print(
+        "| mean ± sd (range) | | "
+        + " ".join(f"| {mean_sd(means[key])}" for key in ("PA", "mPA", "mIoU"))
+        + f" | {np.mean(means['seconds_per_epoch']):.1f} |"
+    )
+
+
+def mean_sd(values: list[float]) -> str:
+    """Mean ± sample standard deviation (lowest-highest) over folds."""
+    sd = float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+    return f"{np.mean(values):.2f} ± {sd:.2f} ({min(values):.2f}-{max(values):.2f})"
 
 
 if __name__ == "__main__":

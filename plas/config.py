@@ -186,6 +186,33 @@ class TrainConfig(Strict):
         "statistics (a batch of a few crops estimates them badly); 'train': updated every step; "
         "'auto': frozen for a pretrained encoder, train for a random one",
     )
+    channel_gain_jitter: float = Field(
+        0.0,
+        ge=0,
+        lt=1,
+        description="training crops only: each colour channel is multiplied by a gain drawn "
+        "from [1 - this, 1 + this] (a white-balance shift: photos of one survey differ in it); "
+        "0: off",
+    )
+    channel_offset_jitter: float = Field(
+        0.0,
+        ge=0,
+        lt=1,
+        description="training crops only: each colour channel (in [0, 1]) is shifted by an "
+        "offset drawn from [-this, this]; 0: off",
+    )
+    class_weighting: Literal["none", "inverse-frequency", "median-frequency"] = Field(
+        "none",
+        description="cross-entropy weight per class from its share f_c of the training masks' "
+        "labelled pixels: mean share / f_c ('inverse-frequency') or median share / f_c "
+        "('median-frequency'), capped at class_weight_max, so that the large classes do not "
+        "decide the loss alone; 'none': every pixel counts the same",
+    )
+    class_weight_max: float = Field(
+        10.0,
+        ge=1,
+        description="cap on a class's loss weight, so a class of a few pixels cannot dominate",
+    )
     early_stopping_patience: int | None = Field(
         None, ge=1, description="stop after this many epochs without a better validation mIoU"
     )

@@ -1,4 +1,5 @@
-"""Stage Two building blocks: crops, augmentation, split, tiling, scores, tables, weights."""
+"""Stage Two building blocks: crops, augmentation, split and folds, tiling, scores, tables,
+weights, class-balanced loss."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import torch
 
 from plas.config import TrainConfig
 from plas.metrics import confusion_matrix
-from plas.segment.augment import augment, random_crop
+from plas.segment.augment import ChannelJitter, augment, random_crop
 from plas.segment.data import (
     CropDataset,
     EpochSampler,
@@ -20,11 +21,13 @@ from plas.segment.data import (
     PointMask,
     Sample,
     folder_samples,
+    group_folds,
     rescale_mask,
     split_by_group,
 )
-from plas.segment.encoders import IMAGENET
+from plas.segment.encoders import IMAGENET, MINUS_ONE_TO_ONE
 from plas.segment.evaluate import evaluation_from_confusion, write_evaluation
+from plas.segment.loss import class_weights, pixel_counts
 from plas.segment.model import build_model, normalisation
 from plas.segment.predict import InferenceSettings, predict_image, predict_logits, tile_origins
 
@@ -68,6 +71,97 @@ def test_flips_move_image_and_mask_together_and_photometry_stays_in_range() -> N
     assert flips_seen == {(False, False), (False, True), (True, False), (True, True)}
 
 
+def test_channel_jitter_shifts_each_channel_of_training_crops_only() -> None:
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (70, 90, 3), dtype=np.uint8)
+    mask = rng.integers(0, 4, (70, 90), dtype=np.uint8)
+    sample = Sample("a", InMemory(image), InMemory(mask), group="a")
+    settings = dict(crop_size=32, normalisation=MINUS_ONE_TO_ONE, crops_per_image=4, seed=2)
+    plain = CropDataset([sample], **settings)
+    jittered = CropDataset([sample], channel_jitter=ChannelJitter(0.3, 0.1), **settings)
+    for index in range(len(plain)):
+        plain_image, plain_mask = plain[index]
+        jittered_image, jittered_mask = jittered[index]
+        assert torch.equal(plain_mask, jittered_mask)  # the same window and flips
+        assert jittered_image.shape == plain_image.shape and jittered_image.dtype == torch.float32
+        assert not torch.equal(plain_image, jittered_image)
+        assert -1 <= float(jittered_image.min()) and float(jittered_image.max()) <= 1
+    # Zero jitter draws nothing: crops are bit-identical to those of the default.
+    off = CropDataset([sample], channel_jitter=ChannelJitter(0.0, 0.0), **settings)
+    assert all(torch.equal(off[i][0], plain[i][0]) for i in range(len(plain)))
+    # Per channel: a grey image comes out coloured, and stays in [0, 1].
+    grey = np.full((8, 8, 3), 128, dtype=np.uint8)
+    labels = np.zeros((8, 8), dtype=np.uint8)
+    out, _ = augment(grey, labels, np.random.default_rng(1), ChannelJitter(0.3, 0.1))
+    assert out.dtype == np.float32 and 0 <= out.min() and out.max() <= 1
+    assert np.ptp(out[0, 0]) > 0.01
+    # The pixels that training never crops (validation, prediction) are untouched inputs.
+    assert np.array_equal(sample.image(), image)
+    with pytest.raises(ValueError, match="channel gain and offset"):
+        ChannelJitter(gain=1.0)
+
+
+def test_class_weights_follow_the_pixel_shares_and_are_capped() -> None:
+    masks = [
+        np.array([[0, 0, 0, 0], [0, 0, 1, 1], [255, 255, 255, 3]], dtype=np.uint8),
+        np.array([[0, 0, 1, 255]], dtype=np.uint8),
+    ]
+    counts = pixel_counts(masks, 5)
+    assert counts.tolist() == [8, 3, 0, 1, 0]  # ignore (255) counts nowhere
+    shares = np.array([8, 3, 1]) / 12
+    inverse = class_weights(counts, "inverse-frequency", max_weight=100)
+    assert inverse == pytest.approx(
+        [shares.mean() / shares[0], shares.mean() / shares[1], 0, shares.mean() / shares[2], 0]
+    )
+    median = class_weights(counts, "median-frequency", max_weight=2)
+    assert median == pytest.approx([3 / 8, 1.0, 0, 2.0, 0])  # 3 / 1 = 3, capped at 2
+    assert median.dtype == np.float32
+    assert class_weights(counts, "none", max_weight=2).tolist() == [1.0] * 5
+    with pytest.raises(ValueError, match="beyond 3"):
+        pixel_counts([np.array([[3]], dtype=np.uint8)], 3)
+
+
+def test_weighted_loss_is_the_weighted_mean_over_labelled_pixels() -> None:
+    """Scaling every weight leaves the loss as it is (it is normalised by the weights), and a
+    weight of 0 on all classes but one gives that class's plain cross-entropy."""
+    from torch.utils.data import DataLoader
+
+    from plas.segment.train import _Schedule, _train_one_epoch, parameter_groups
+
+    image, mask = coordinate_image(64, 64)
+    mask = mask % 3
+    mask[:8] = 255
+    config = TrainConfig(epochs=1, crop_size=64, batch_size=2, pretrained="none", device="cpu")
+
+    def first_loss(weights: list[float] | None, targets: np.ndarray) -> float:
+        """The epoch's loss over its one batch, taken before the optimiser's step."""
+        sample = Sample("a", InMemory(image), InMemory(targets), "a")
+        dataset = CropDataset([sample] * 2, crop_size=64, normalisation=normalisation(config))
+        model = build_model(config, 3)
+        optimizer = torch.optim.Adam(parameter_groups(model, config))
+        scaler = torch.amp.GradScaler("cpu", enabled=False)
+        weight = None if weights is None else torch.tensor(weights)
+        torch.manual_seed(0)  # the same dropout in every call
+        return _train_one_epoch(
+            model,
+            DataLoader(dataset, batch_size=2),
+            optimizer,
+            scaler,
+            torch.device("cpu"),
+            config,
+            _Schedule(config, 1, 1),
+            weight,
+        )
+
+    plain = first_loss(None, mask)
+    assert first_loss([2.0, 2.0, 2.0], mask) == pytest.approx(plain, rel=1e-4)
+    only_class_1 = np.where(mask == 1, mask, 255).astype(np.uint8)
+    assert first_loss([0.0, 1.0, 0.0], mask) == pytest.approx(
+        first_loss(None, only_class_1), rel=1e-4
+    )
+    assert first_loss([0.5, 1.0, 3.0], mask) != pytest.approx(plain, rel=1e-3)
+
+
 def test_crops_depend_on_seed_epoch_and_index_only() -> None:
     image, mask = coordinate_image(100, 120)
     sample = Sample("a", InMemory(image), InMemory(mask), group="a")
@@ -90,6 +184,23 @@ def test_eilat_split_keeps_every_source_photo_on_one_side(eilat_dir: Path) -> No
     assert len({s.group for s in validation}) == 3
     assert not {s.group for s in train} & {s.group for s in validation}
     assert len(train) + len(validation) == 47
+
+
+def test_eilat_folds_validate_every_photo_once_and_never_on_both_sides(eilat_dir: Path) -> None:
+    samples, _ = folder_samples(eilat_dir / "images", eilat_dir / "labels")
+    folds = group_folds(samples, 4, seed=0)
+    validated: list[str] = []
+    for train, validation in folds:
+        train_groups, validation_groups = {s.group for s in train}, {s.group for s in validation}
+        assert not train_groups & validation_groups
+        assert len(validation_groups) == 3 and len(train) + len(validation) == 47
+        validated += sorted(validation_groups)
+    assert sorted(validated) == sorted({s.group for s in samples})  # each photo exactly once
+    # Fold 0 is the bench's fixed split, so the cross-validation contains it.
+    _, fixed = split_by_group(samples, validation_fraction=0.25, seed=0)
+    assert [s.name for s in folds[0][1]] == [s.name for s in fixed]
+    with pytest.raises(ValueError, match="folds must be between 2 and the 12 groups"):
+        group_folds(samples, 13)
 
 
 def test_folder_samples_reject_images_without_masks(tmp_path: Path) -> None:

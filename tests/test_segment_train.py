@@ -19,7 +19,7 @@ from plas.labels.labelset import read_labelset
 from plas.segment.card import read_card
 from plas.segment.data import folder_samples, load_mask, split_by_group
 from plas.segment.evaluate import evaluate_segmenter
-from plas.segment.model import read_checkpoint
+from plas.segment.model import atomic_save, read_checkpoint
 from plas.segment.train import EpochRecord, SegmentationData, _Progress, _update, train_segmenter
 from plas.version import code_version
 
@@ -165,6 +165,33 @@ def test_resume_refuses_changed_settings(eilat_dir: Path, tmp_path: Path) -> Non
     changed = TrainConfig(epochs=2, **{**TINY, "crop_size": 96})
     with pytest.raises(ValueError, match="crop_size: 64 -> 96"):
         train_segmenter(data, changed, tmp_path)
+
+
+def test_colour_jitter_and_balanced_loss_train_and_old_checkpoints_resume(
+    eilat_dir: Path, tmp_path: Path
+) -> None:
+    """Both levers train on real tiles and are recorded in the card; a checkpoint written
+    before they existed resumes as a run with them off, and refuses a run with them on."""
+    data = tiny_data(eilat_dir)
+    data = SegmentationData(data.train, [], data.class_names)
+    levers = dict(
+        channel_gain_jitter=0.2, channel_offset_jitter=0.05, class_weighting="median-frequency"
+    )
+    result = train_segmenter(data, TrainConfig(epochs=1, **TINY, **levers), tmp_path / "levers")
+    assert torch.isfinite(torch.tensor(result.history[0].loss))
+    parameters = read_card(result.last_checkpoint)["parameters"]
+    assert parameters["class_weighting"] == "median-frequency"
+    assert parameters["channel_gain_jitter"] == 0.2
+
+    old = tmp_path / "old"
+    train_segmenter(data, TrainConfig(epochs=1, **TINY), old)
+    checkpoint = read_checkpoint(old / "last.pt")
+    for key in (*levers, "class_weight_max"):
+        del checkpoint["config"][key]  # as written before these settings existed
+    atomic_save(checkpoint, old / "last.pt")
+    assert train_segmenter(data, TrainConfig(epochs=2, **TINY), old).resumed_from_epoch == 1
+    with pytest.raises(ValueError, match="class_weighting: 'none' -> 'median-frequency'"):
+        train_segmenter(data, TrainConfig(epochs=3, **TINY, **levers), old)
 
 
 def test_early_stopping_counts_epochs_without_a_better_miou() -> None:

@@ -1,11 +1,16 @@
 """Training crops and the paper's photometric/geometric augmentation.
 
 Raine et al. train DeepLabv3+ with random horizontal and vertical flips and a random gain and
-gamma in [0.8, 1.2]. Every random draw comes from a generator the caller passes in, so a crop is
-a pure function of (seed, epoch, index) and a resumed run sees the same data it would have seen.
+gamma in [0.8, 1.2]. :class:`ChannelJitter` adds a per-channel gain and offset (off by default):
+EilatMixx's photos differ in white balance and exposure, so that a class's colour in one photo
+is another class's in the next. Every random draw comes from a generator the caller passes in,
+so a crop is a pure function of (seed, epoch, index) and a resumed run sees the same data it
+would have seen.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -35,10 +40,40 @@ def random_crop(
     return image[top : top + size, left : left + size], mask[top : top + size, left : left + size]
 
 
+@dataclass(frozen=True)
+class ChannelJitter:
+    """A white-balance shift: each channel ``c`` becomes ``g_c * x + o_c`` (x in [0, 1]), with
+    ``g_c`` drawn from [1 - gain, 1 + gain] and ``o_c`` from [-offset, offset]. Zero for both
+    draws nothing, so crops are exactly those without it."""
+
+    gain: float = 0.0
+    offset: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.gain < 1.0 and 0.0 <= self.offset < 1.0):
+            raise ValueError(f"channel gain and offset must be in [0, 1), got {self}")
+
+    @property
+    def active(self) -> bool:
+        return self.gain > 0 or self.offset > 0
+
+    def __call__(self, scaled: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """float32 [H, W, 3] in [0, 1] -> the same, shifted per channel and clipped."""
+        if not self.active:
+            return scaled
+        gains = rng.uniform(1.0 - self.gain, 1.0 + self.gain, size=3).astype(np.float32)
+        offsets = rng.uniform(-self.offset, self.offset, size=3).astype(np.float32)
+        return np.clip(scaled * gains + offsets, 0.0, 1.0)
+
+
 def augment(
-    image: np.ndarray, mask: np.ndarray, rng: np.random.Generator
+    image: np.ndarray,
+    mask: np.ndarray,
+    rng: np.random.Generator,
+    channel_jitter: ChannelJitter = ChannelJitter(),
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Random h/v flips (image and mask together), then gain and gamma on the image only.
+    """Random h/v flips (image and mask together), then gain and gamma, and the channel jitter
+    if any, on the image only.
 
     image uint8 [H, W, 3], mask uint8 [H, W] -> float32 [H, W, 3] in [0, 1], uint8 [H, W].
     """
@@ -50,4 +85,5 @@ def augment(
     gamma = rng.uniform(*GAMMA_RANGE)
     scaled = image.astype(np.float32) / 255.0
     scaled = np.clip(gain * scaled, 0.0, 1.0) ** gamma
+    scaled = channel_jitter(scaled, rng)
     return scaled.astype(np.float32), np.ascontiguousarray(mask)

@@ -23,7 +23,7 @@ from torch.utils.data import Dataset, Sampler
 from plas.images import IMAGE_SUFFIXES
 from plas.labels import IGNORE
 from plas.quarantine import Rejection
-from plas.segment.augment import augment, random_crop
+from plas.segment.augment import ChannelJitter, augment, random_crop
 from plas.segment.encoders import Normalisation
 
 ArraySource = str | Path | Callable[[], np.ndarray]
@@ -182,6 +182,24 @@ def split_by_group(
     return train, validation
 
 
+def group_folds(
+    samples: Sequence[Sample], folds: int, *, seed: int = 0
+) -> list[tuple[list[Sample], list[Sample]]]:
+    """(train, validation) for each of ``folds`` folds: every group is validated in exactly one
+    fold and is wholly on one side in every fold (cross-validation by source photo).
+
+    The groups are shuffled as :func:`split_by_group` shuffles them with the same ``seed`` and
+    dealt out in consecutive runs, so with ``folds = 1 / validation_fraction`` the first fold
+    is that function's split: cross-validation scores include the fixed split's.
+    """
+    groups = sorted({sample.group for sample in samples})
+    if not 2 <= folds <= len(groups):
+        raise ValueError(f"folds must be between 2 and the {len(groups)} groups, got {folds}")
+    order = np.random.default_rng(seed).permutation(len(groups))
+    runs = np.array_split(order, folds)
+    return [split_by_group(samples, validation_groups=[groups[i] for i in run]) for run in runs]
+
+
 class CropDataset(Dataset):
     """Random augmented crops for training: ``crops_per_image`` per sample and epoch.
 
@@ -189,6 +207,8 @@ class CropDataset(Dataset):
     from a generator seeded by (seed, epoch, i): what a crop looks like depends neither on the
     number of workers nor on whether the run was resumed. Decoded, rescaled pairs are cached per
     worker process (workers are persistent). Crops are normalised as the encoder expects.
+    Only these training crops get ``channel_jitter``; validation and prediction read images
+    as they are.
     """
 
     def __init__(
@@ -201,6 +221,7 @@ class CropDataset(Dataset):
         crops_per_image: int = 1,
         seed: int = 0,
         cache: bool = True,
+        channel_jitter: ChannelJitter = ChannelJitter(),
     ) -> None:
         if not samples:
             raise ValueError("no training samples")
@@ -211,6 +232,7 @@ class CropDataset(Dataset):
         self.crops_per_image = crops_per_image
         self.seed = seed
         self.cache = cache
+        self.channel_jitter = channel_jitter
         self._cached: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def __len__(self) -> int:
@@ -231,7 +253,7 @@ class CropDataset(Dataset):
         rng = np.random.default_rng([self.seed, epoch, item])
         image, mask = self.pair(item % len(self.samples))
         image, mask = random_crop(image, mask, self.crop_size, rng)
-        image, mask = augment(image, mask, rng)
+        image, mask = augment(image, mask, rng, self.channel_jitter)
         return self.normalisation(image), torch.from_numpy(mask.astype(np.int64))  # [3,S,S], [S,S]
 
 

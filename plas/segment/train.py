@@ -15,6 +15,11 @@ first. Measured on EilatMixx (bench/stage_two.py, dense masks, 8 epochs of 17 st
 cores, one seed), these settings, the paper's plain Adam (1e-3 everywhere, constant, batch norm
 trained) and a frozen encoder all reach 6-7 validation mIoU: at a CPU budget the number of steps
 decides, so the frozen encoder, a third of the cost per step, buys the most.
+
+Two levers against the photo-to-photo shift, both off by default: a per-channel colour jitter
+of the training crops (``channel_gain_jitter``, ``channel_offset_jitter``) and class weights in
+the loss (``class_weighting``). In a 4-fold photo cross-validation on EilatMixx (8 epochs, one
+seed) neither raised validation mIoU over the plain run's 7.8 (bench/stage_two.py ``--folds``).
 """
 
 from __future__ import annotations
@@ -34,9 +39,11 @@ from torch.utils.data import DataLoader
 
 from plas.config import TrainConfig, refuse_changed_settings
 from plas.labels import IGNORE
+from plas.segment.augment import ChannelJitter
 from plas.segment.card import build_card, card_path, write_card
 from plas.segment.data import CropDataset, EpochSampler, Sample, in_memory
 from plas.segment.evaluate import evaluate_model
+from plas.segment.loss import class_weights, pixel_counts
 from plas.segment.model import (
     atomic_save,
     autocast,
@@ -188,7 +195,9 @@ def train_segmenter(
         scale=config.scale,
         crops_per_image=config.crops_per_image,
         seed=config.seed,
+        channel_jitter=ChannelJitter(config.channel_gain_jitter, config.channel_offset_jitter),
     )
+    weights = _loss_weights(dataset, data.num_classes, config, device)
     batch_size = min(config.batch_size, len(dataset))
     if batch_size < 2:
         raise ValueError("training needs at least 2 crops per epoch (batch norm); add images")
@@ -216,7 +225,7 @@ def train_segmenter(
         started = time.perf_counter()
         sampler.set_epoch(epoch)
         schedule = _Schedule(config, len(loader), epoch)
-        loss = _train_one_epoch(model, loader, optimizer, scaler, device, config, schedule)
+        loss = _train_one_epoch(model, loader, optimizer, scaler, device, config, schedule, weights)
         scores = None
         if validation:
             scores = evaluate_model(model, validation, data.class_names, settings).scores
@@ -300,8 +309,26 @@ def _train_mode(model: torch.nn.Module, config: TrainConfig) -> None:
                 module.eval()
 
 
-def _train_one_epoch(model, loader, optimizer, scaler, device, config, schedule) -> float:
-    """Mean cross-entropy per labelled pixel (ignore = 255) over one epoch."""
+def _loss_weights(
+    dataset: CropDataset, num_classes: int, config: TrainConfig, device: torch.device
+) -> torch.Tensor | None:
+    """Per-class cross-entropy weights from the training masks at the training scale; None
+    when every pixel counts the same."""
+    if config.class_weighting == "none":
+        return None
+    masks = (dataset.pair(i)[1] for i in range(len(dataset.samples)))
+    weights = class_weights(
+        pixel_counts(masks, num_classes), config.class_weighting, config.class_weight_max
+    )
+    log.info(
+        "class weights (%s): %s", config.class_weighting, [round(float(w), 3) for w in weights]
+    )
+    return torch.from_numpy(weights).to(device)
+
+
+def _train_one_epoch(model, loader, optimizer, scaler, device, config, schedule, weights) -> float:
+    """Mean cross-entropy per labelled pixel (ignore = 255) over one epoch; with class
+    ``weights``, the weighted mean (each pixel counts its class's weight)."""
     _train_mode(model, config)
     encoder_learns = schedule.epoch > config.encoder_frozen_epochs
     for parameter in model.encoder.parameters():
@@ -310,14 +337,17 @@ def _train_one_epoch(model, loader, optimizer, scaler, device, config, schedule)
     for index, (images, masks) in enumerate(loader):  # [B, 3, S, S], [B, S, S]
         images = images.to(device, non_blocking=True, memory_format=torch.channels_last)
         masks = masks.to(device, non_blocking=True)
-        labelled = int((masks != IGNORE).sum())
+        known = masks != IGNORE
+        labelled = float(weights[masks[known]].sum()) if weights is not None else int(known.sum())
         if labelled == 0:
             continue
         for group in optimizer.param_groups:
             group["lr"] = group["base_lr"] * schedule.factor(index)
         with autocast(device, config.precision):
             logits = model(images)  # [B, C, S, S]
-        loss = F.cross_entropy(logits.float(), masks, ignore_index=IGNORE, reduction="sum")
+        loss = F.cross_entropy(
+            logits.float(), masks, weight=weights, ignore_index=IGNORE, reduction="sum"
+        )
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(loss / labelled).backward()
         scaler.step(optimizer)
@@ -436,9 +466,11 @@ _RESUMABLE_CHANGES = {
 def _restore(path, config, data, model, optimizer, scaler) -> _Progress:
     checkpoint = read_checkpoint(path)
     classes = checkpoint["num_classes"]
+    # A setting added after the checkpoint was written ran at its default (off) in that run.
+    defaults = {name: spec.default for name, spec in TrainConfig.model_fields.items()}
     refuse_changed_settings(
         path,
-        checkpoint["config"],
+        {**defaults, **checkpoint["config"]},
         config.model_dump(mode="json"),
         _RESUMABLE_CHANGES,
         [f"num_classes: {classes} -> {data.num_classes}"] if classes != data.num_classes else [],
