@@ -147,10 +147,10 @@ def gpu_resources(client: Client) -> dict[str, float] | None:
     return {GPU_RESOURCE: 1} if has_gpu else None
 
 
-def worker_slots(client: Client | None = None) -> int:
+def worker_slots() -> int:
     """How many Dask tasks the open cluster runs at once (threads over all workers); 1 when no
     cluster is open."""
-    client = client or active_client()
+    client = active_client()
     if client is None:
         return 1
     workers = client.scheduler_info(n_workers=-1).get("workers", {})

@@ -67,7 +67,7 @@ class MaskSink(Protocol):
 
 
 def mask_key(
-    image_id: str, points: Points, config: PropagationConfig, weights_sha256: str | None = None
+    image_id: str, points: Points, config: PropagationConfig, weights_sha256: str | None
 ) -> str:
     """The cache key of one mask: image content hash, its points, the configuration, the
     encoder weights by content (``config`` names them only by path), the code."""

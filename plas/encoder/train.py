@@ -69,10 +69,10 @@ class IterationRecord:
 
 @dataclass(frozen=True)
 class EncoderTrainResult:
-    """The trained ``state_dict`` (also at the URI ``weights`` when written), the iterations done, the
-    iteration a resumed run started after (0 = fresh), whether the cache answered, the history
-    (empty on a cache hit: it is in the card), the cache key, and the loss on fixed crops
-    before and after training."""
+    """The trained ``state_dict`` (also at the URI ``weights`` when written), the iterations
+    done, the iteration a resumed run started after (0 = fresh), whether the cache answered,
+    the history (empty on a cache hit: it is in the card), the cache key, and the loss on fixed
+    crops before and after training."""
 
     state_dict: dict[str, torch.Tensor] = field(repr=False)
     weights: str | None
