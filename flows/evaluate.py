@@ -105,16 +105,18 @@ def evaluate_segmenter(params: EvaluateParams) -> SegmenterEvaluation:
 
 
 def _score_key(context: Any, parameters: dict[str, Any]) -> str:
-    """What the score depends on: every propagated mask's key and every ground-truth write, so
-    an unchanged rerun reads no mask (1,000 images: four store reads each)."""
-    from plas.stage_one import survey_jobs
+    """What the score depends on: the key of every stored propagated mask and every
+    ground-truth write, both from the mask index, so an unchanged rerun reads no mask (1,000
+    images: four store reads each) and the flow builds no per-point job list for the key."""
     from plas.store.masks import MaskStore
 
     catalog, survey = parameters["catalog"], parameters["survey"]
-    truth = MaskStore(catalog.storage.root).index(kind="ground_truth", survey=survey)
+    store = MaskStore(catalog.storage.root)
+    truth = store.index(kind="ground_truth", survey=survey)
     writes = sorted(zip(truth["image_id"], truth["written_at"].astype(str), strict=True))
-    jobs = sorted(job.key for job in survey_jobs(catalog, survey))
-    return cache_key("score-propagation", survey, jobs, writes)
+    propagated = store.index(kind="propagated", survey=survey)
+    keys = sorted(zip(propagated["image_id"], propagated["cache_key"].astype(str), strict=True))
+    return cache_key("score-propagation", survey, keys, writes)
 
 
 @task(

@@ -190,8 +190,10 @@ def propagate(catalog: Catalog, params: PropagateParams) -> PropagationSummary:
             else:
                 outcomes.extend(result)
             update_progress_artifact(progress, 100.0 * done / len(shards))
+        # On a worker: reading one index file per written mask grew the flow's memory with the
+        # survey (+46 MB for 1,000 files, measured in-process).
+        runtime.run_on_cluster(MaskStore.compact_index, [(MaskStore(catalog.storage.root),)])
     quarantine_outcomes(catalog.storage.root, params.survey, outcomes)
-    MaskStore(catalog.storage.root).compact_index()
     summary = _summarise(params.survey, jobs, shards, outcomes, started)
     _publish_table(summary)
     logger.info("propagation of %s: %s", params.survey, summary.model_dump())

@@ -10,11 +10,12 @@ PNGs (:class:`PngFolder`).
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 import pandas as pd
@@ -28,6 +29,9 @@ from plas.labels.labelset import LabelSet
 from plas.labels.points import Points
 from plas.quarantine import Rejection
 from plas.store.outputs import file_sha256
+
+if TYPE_CHECKING:
+    from plas.store.masks import MaskStore
 
 # Columns of the points table, in the order of Points(rows, cols, classes).
 POINT_COLUMNS = ("row", "column", "class_index")
@@ -166,14 +170,23 @@ class SurveyStore:
     attrs: dict[str, Any] = field(default_factory=dict)
     overwrite: bool = False  # recompute even where the store has the image under its key
 
-    def is_stored(self, job: ImageJob) -> bool:
-        return not self.overwrite and stored_key(self.root, self.survey, job.image_id) == job.key
-
-    def write(self, job: ImageJob, image: np.ndarray, result: PropagationResult) -> None:
+    @functools.cached_property
+    def _store(self) -> MaskStore:
+        """One store per sink: a fresh one per image reopened the Zarr root and the survey's
+        group at every lookup and write (about 25 ms an image)."""
         from plas.store.masks import MaskStore
 
+        return MaskStore(self.root)
+
+    def is_stored(self, job: ImageJob) -> bool:
+        """True where the store holds the image's mask under the job's key."""
+        if self.overwrite or not self._store.has(self.survey, job.image_id):
+            return False
+        return self._store.attrs(self.survey, job.image_id).get("cache_key") == job.key
+
+    def write(self, job: ImageJob, image: np.ndarray, result: PropagationResult) -> None:
         attrs = {**self.attrs, "cache_key": job.key, "points": len(job.points)}
-        MaskStore(self.root).write(self.survey, job.image_id, result.mask, result.agreement, attrs)
+        self._store.write(self.survey, job.image_id, result.mask, result.agreement, attrs)
 
 
 def unstored_jobs(root: str, survey: str, jobs: Sequence[ImageJob]) -> list[ImageJob]:
@@ -185,16 +198,6 @@ def unstored_jobs(root: str, survey: str, jobs: Sequence[ImageJob]) -> list[Imag
     index = MaskStore(root).index(kind="propagated", survey=survey)
     stored = dict(zip(index["image_id"], index["cache_key"]))
     return [job for job in jobs if stored.get(job.image_id) != job.key]
-
-
-def stored_key(root: str, survey: str, image_id: str) -> str | None:
-    """The cache key a stored mask was written under, or None if the image has no mask."""
-    from plas.store.masks import MaskStore
-
-    store = MaskStore(root)
-    if not store.has(survey, image_id):
-        return None
-    return store.attrs(survey, image_id).get("cache_key")
 
 
 @dataclass(frozen=True)

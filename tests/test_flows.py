@@ -334,3 +334,31 @@ def test_survey_rule_fits_one_classifier_per_survey_and_reruns_are_cache_hits(
     grown = propagate_survey(params)
     assert grown.images == 4 and grown.computed == 4
     assert_one_intact_mask_per_image(catalog)
+
+
+def test_score_key_follows_the_stored_masks_keys_and_the_ground_truth(tmp_path):
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from plas_flows.evaluate import _score_key
+
+    store = MaskStore(tmp_path)
+    mask = np.zeros((4, 6), np.uint8)
+    for image_id in ("a", "b"):
+        store.write(SURVEY, image_id, mask, None, {"method": "imported"}, kind="ground_truth")
+        store.write(SURVEY, image_id, mask, mask, {"cache_key": f"key-{image_id}"})
+    parameters = {
+        "catalog": SimpleNamespace(storage=SimpleNamespace(root=str(tmp_path))),
+        "survey": SURVEY,
+    }
+    first = _score_key(None, parameters)
+    store.compact_index()
+    assert _score_key(None, parameters) == first  # compaction changes files, not content
+    store.write(SURVEY, "b", mask, mask, {"cache_key": "key-b"})
+    assert _score_key(None, parameters) == first  # the same mask rewritten under its key
+    store.write(SURVEY, "b", mask + 1, mask, {"cache_key": "key-b2"})
+    changed = _score_key(None, parameters)
+    assert changed != first
+    store.write(SURVEY, "a", mask, None, {"method": "imported"}, kind="ground_truth")
+    assert _score_key(None, parameters) != changed  # new ground truth is scored again

@@ -263,17 +263,36 @@ def optimise_centres(
     scratch = Scratch(problems, per_step, k, device)
     point_scratch = Scratch(problems, point_rows.shape[1], k, device)
 
-    problem_point_rows = point_rows[image_of]  # [BM, Q, 1 + D]
-    problem_conflicts, problem_counts = points.conflicts[image_of], points.counts[image_of]
+    # Per-problem state, in slot order. While problems stop, the ones still running are moved
+    # to the front (a stable partition, so they meet in the order they had), and every step
+    # works on views [:A] instead of ~20 index copies and writes back of the running subset.
+    state = {
+        "point_rows": point_rows[image_of],  # [BM, Q, 1 + D]
+        "conflicts": points.conflicts[image_of],
+        "counts": points.counts[image_of],
+        # Every step's X, Y in one gather (index_select: advanced indexing was 20x slower).
+        "draw_xy": xy.index_select(0, draws.reshape(-1)).view(*draws.shape, 2),  # [BM, S, P, 2]
+        "flat_draws": draws + (image_of * num_pixels)[:, None, None],  # into flat_features
+        "sigma_xy": sigma_xy,
+        "sigma_t": sigma_t,
+        "weight": weight,
+    }
+    problem_of = torch.arange(problems, device=device)  # slot -> problem
 
-    flat_draws = draws + (image_of * num_pixels)[:, None, None]  # into flat_features
-
-    def loss_of(which: slice | torch.Tensor, live: torch.Tensor, draw: int | torch.Tensor):
-        pixels, flat_pixels = draws[which, draw], flat_draws[which, draw]
-        drawn = _gather_rows(xy, flat_features, pixels, flat_pixels, rows[: len(live)], staging)
+    def loss_of(running: int, live: torch.Tensor, draw: int | torch.Tensor):
+        if isinstance(draw, int):
+            flat_pixels, pixel_xy = (
+                state["flat_draws"][:running, draw],
+                state["draw_xy"][:running, draw],
+            )
+        else:
+            slots = torch.arange(running, device=device)
+            flat_pixels, pixel_xy = state["flat_draws"][slots, draw], state["draw_xy"][slots, draw]
+        drawn = _gather_rows(pixel_xy, flat_features, flat_pixels, rows[:running], staging)
         return loss_and_gradient(
-            drawn, problem_point_rows[which], problem_conflicts[which], problem_counts[which],
-            live, sigma_xy[which], sigma_t[which], weight[which], scratch, point_scratch,
+            drawn, state["point_rows"][:running], state["conflicts"][:running],
+            state["counts"][:running], live, state["sigma_xy"][:running],
+            state["sigma_t"][:running], state["weight"][:running], scratch, point_scratch,
         )  # fmt: skip
 
     adam = _Adam(centres)
@@ -281,51 +300,63 @@ def optimise_centres(
     best = centres.clone()
     best_loss = [math.inf] * problems
     evaluated = [0] * problems  # draws used so far
+    running = problems  # the first `running` slots have not stopped
     for step in range(1, config.max_steps + 1):
-        active = [row for row in range(problems) if not plateau.stopped[row]]
-        if not active:
-            break
-        # While every problem runs, a slice: views instead of ~20 index copies.
-        which = slice(None) if len(active) == problems else torch.tensor(active, device=device)
-        if step % config.clamp_every == 0:
+        if step % config.clamp_every == 0:  # stopped problems too: their last iterate competes
             centres[:, :, 0].clamp_(0, x_max)
             centres[:, :, 1].clamp_(0, y_max)
-        live = centres[which]  # [A, K, D]; read before the update below
-        loss, _, _, gradient = loss_of(which, live, step - 1)
+        live = centres[:running]  # [A, K, D]; read before the update below
+        loss, _, _, gradient = loss_of(running, live, step - 1)
         losses = loss.tolist()  # the bookkeeping of a few numbers runs in Python
-        improved = [i for i, row in enumerate(active) if losses[i] < best_loss[row]]
-        if improved:
-            rows_improved = torch.tensor([active[i] for i in improved], device=device)
-            best[rows_improved] = live[torch.tensor(improved, device=device)]
-        lr = torch.tensor([plateau.lr[row] for row in active], dtype=torch.float64)
-        centres[which] = adam.step(which, live, gradient, lr.to(device), step)
-        for row, value in zip(active, losses, strict=True):
-            best_loss[row] = min(best_loss[row], value)
-            evaluated[row] = step
-        plateau.step(active, losses)
-    every = torch.arange(problems, device=device)
-    final_loss = loss_of(every, centres, torch.tensor(evaluated, device=device))[0]
+        improved = [slot for slot in range(running) if losses[slot] < best_loss[slot]]
+        if len(improved) == running:
+            best[:running] = live
+        elif improved:
+            best[torch.tensor(improved, device=device)] = live[improved]
+        lr = torch.tensor(plateau.lr[:running], dtype=torch.float64)
+        centres[:running] = adam.step(slice(0, running), live, gradient, lr.to(device), step)
+        for slot, value in enumerate(losses):
+            best_loss[slot] = min(best_loss[slot], value)
+            evaluated[slot] = step
+        plateau.step(list(range(running)), losses)
+        still = [slot for slot in range(running) if not plateau.stopped[slot]]
+        if len(still) < running:
+            order = still + [slot for slot in range(problems) if slot not in still]
+            index = torch.tensor(order, device=device)
+            for name, value in state.items():
+                state[name] = value[index]
+            centres, best, problem_of = centres[index], best[index], problem_of[index]
+            adam.permute(index)
+            plateau.permute(order)
+            best_loss = [best_loss[slot] for slot in order]
+            evaluated = [evaluated[slot] for slot in order]
+            running = len(still)
+        if not running:
+            break
+    final_loss = loss_of(problems, centres, torch.tensor(evaluated, device=device))[0]
     final_is_best = final_loss < torch.tensor(best_loss, device=device, dtype=final_loss.dtype)
     best[final_is_best] = centres[final_is_best]
-    return best.reshape(batch, num_members, *best.shape[1:])
+    by_problem = torch.empty_like(best)
+    by_problem[problem_of] = best
+    return by_problem.reshape(batch, num_members, *best.shape[1:])
 
 
 def _gather_rows(
-    xy: torch.Tensor,
+    pixel_xy: torch.Tensor,
     flat_features: torch.Tensor,
-    pixels: torch.Tensor,
     flat_pixels: torch.Tensor,
     out: torch.Tensor,
     staging: torch.Tensor,
 ) -> torch.Tensor:
-    """[X, Y, T] of the drawn ``pixels [A, P]`` (``flat_pixels``: the same, offset by their
-    image into ``flat_features [B * N, C_T]``) into ``out [A, P, 1 + D]`` (its first column is
-    left as it is), from ``xy [N, 2]``, through ``staging [>= A * P, C_T]``: an index_select
-    into a fresh tensor faults its pages in again at every step (4x slower at 9,000 rows)."""
+    """[X, Y, T] of the drawn pixels into ``out [A, P, 1 + D]`` (its first column is left as
+    it is): ``pixel_xy [A, P, 2]`` already gathered, T from ``flat_features [B * N, C_T]`` at
+    ``flat_pixels [A, P]`` (offset by their image), through ``staging [>= A * P, C_T]``: an
+    index_select into a fresh tensor faults its pages in again at every step (4x slower at
+    9,000 rows)."""
     flat = flat_pixels.reshape(-1)
     gathered = torch.index_select(flat_features, 0, flat, out=staging[: flat.numel()])
-    out[..., 1:3] = xy[pixels]
-    out[..., 3:] = gathered.view(*pixels.shape, -1)
+    out[..., 1:3] = pixel_xy
+    out[..., 3:] = gathered.view(*flat_pixels.shape, -1)
     return out
 
 
@@ -353,6 +384,10 @@ class _Adam:
     def __init__(self, params: torch.Tensor) -> None:
         self.mean = torch.zeros_like(params)
         self.square = torch.zeros_like(params)
+
+    def permute(self, order: torch.Tensor) -> None:
+        """Reorder the rows, as the caller reorders its problems."""
+        self.mean, self.square = self.mean[order], self.square[order]
 
     def step(
         self,
@@ -384,6 +419,12 @@ class _Plateau:
         self.best = [math.inf] * problems
         self.bad_steps = [0] * problems
         self.stopped = [False] * problems
+
+    def permute(self, order: list[int]) -> None:
+        """Reorder the rows, as the caller reorders its problems."""
+        for name in ("lr", "best", "bad_steps", "stopped"):
+            values = getattr(self, name)
+            setattr(self, name, [values[row] for row in order])
 
     def step(self, rows: list[int], losses: list[float]) -> None:
         config = self.config
