@@ -42,8 +42,11 @@ class IngestSummary(BaseModel):
 def ingest_task(catalog: Catalog, survey_id: str) -> IngestSummary:
     from plas.ingest import ingest_survey as ingest
 
-    # On a worker when a cluster is open: the tables it builds grow with the survey.
-    (report,) = runtime.run_on_cluster(ingest, [(catalog, survey_id)])
+    # On a worker when a cluster is open: the tables it builds grow with the survey; its dense
+    # masks are stored by every worker.
+    (report,) = runtime.run_on_cluster(
+        ingest, [(catalog, survey_id, runtime.run_from_task, runtime.worker_slots())]
+    )
     return IngestSummary.model_validate({**vars(report), "summary": report.summary()})
 
 

@@ -167,6 +167,20 @@ def run_on_cluster(function: Callable[..., T], calls: Sequence[tuple[Any, ...]])
     return client.gather([client.submit(function, *args, pure=False) for args in calls])
 
 
+def run_from_task(function: Callable[..., T], calls: Sequence[tuple[Any, ...]]) -> list[T]:
+    """:func:`run_on_cluster` for a function that itself runs on a worker (handed to plas as
+    its ``map_calls``): it leaves the worker's task slot while it waits, so that slot works on
+    the calls too; outside a worker, one after another."""
+    from distributed import get_worker, worker_client
+
+    try:
+        get_worker()
+    except ValueError:  # not inside a Dask task
+        return [function(*args) for args in calls]
+    with worker_client() as client:
+        return client.gather([client.submit(function, *args, pure=False) for args in calls])
+
+
 def result_storage_location(storage_root: str) -> str:
     """Where Prefect keeps cached task results: the override, else under the storage root."""
     override = os.environ.get(RESULT_STORAGE_ENV)

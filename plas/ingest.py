@@ -12,14 +12,16 @@ interrupted run is simply repeated: an image counts as ingested only once its ro
 from __future__ import annotations
 
 import hashlib
+import itertools
 import os
 import re
 import time
 from collections import Counter, deque
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import PurePosixPath
+from typing import TypeVar
 
 import numpy as np
 import pandas as pd
@@ -28,6 +30,7 @@ from plas.catalog import (
     Catalog,
     CatalogError,
     MasksSource,
+    SamplePoints,
     Survey,
     effective_labelset,
     index_remap,
@@ -40,6 +43,7 @@ from plas.labels.coralnet import read_point_csv
 from plas.labels.labelset import LabelSet
 from plas.labels.masks import read_colour_mask, read_index_mask, sample_points
 from plas.labels.mlc import read_mlc_points
+from plas.labels.points import Points
 from plas.labels.table import POINT_COLUMNS
 from plas.quarantine import Rejection
 from plas.store import parquet
@@ -47,6 +51,10 @@ from plas.store.archive import ArchiveError, Member, iter_members
 from plas.store.masks import MaskStore
 
 MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".gif")
+MASKS_PER_CALL = 32  # mask files a decode-and-store call gets: its bytes travel with it
+
+T = TypeVar("T")
+MapCalls = Callable[[Callable[..., T], Sequence[tuple]], list[T]]
 
 
 @dataclass
@@ -330,7 +338,9 @@ class _SurveyIngest:
             self.report.points_excluded = int(frame.attrs.get("excluded", 0))
         return frame
 
-    def import_masks(self, new_images: list[_NewImage]) -> pd.DataFrame:
+    def import_masks(
+        self, new_images: list[_NewImage], map_calls: MapCalls, parts: int
+    ) -> pd.DataFrame:
         """Store the dense masks of new images as ground truth; sample points from them when asked."""
         masks = self.survey.masks
         assert masks is not None
@@ -341,17 +351,17 @@ class _SurveyIngest:
         sampled: list[pd.DataFrame] = []
         stored = _store_masks(
             self.catalog, self.survey, masks, self.original, self.labelset, targets, self.rejections,
-            kind="ground_truth", reject_unmatched=False,
+            kind="ground_truth", reject_unmatched=False, sample=self.survey.sample_points,
+            map_calls=map_calls, parts=parts,
         )  # fmt: skip
         found: set[str] = set()
-        for target, mask, item in stored:
-            by_id[target.image_id].mask_uri = item.uri
+        for written in stored:
+            target = written.target
+            by_id[target.image_id].mask_uri = written.uri
             found.add(target.image_id)
             self.report.masks_added += 1
-            if self.survey.sample_points is not None:
-                drawn = sample_points(
-                    mask, self.survey.sample_points.n, self.survey.sample_points.seed
-                )
+            if written.points is not None:
+                drawn = written.points
                 sampled.append(
                     pd.DataFrame(
                         {
@@ -375,8 +385,15 @@ class _SurveyIngest:
         return pd.concat(sampled, ignore_index=True) if sampled else pd.DataFrame()
 
 
-def ingest_survey(catalog: Catalog, survey_id: str) -> IngestReport:
-    """Ingest one survey (idempotent); returns counts, timing and every rejection."""
+def ingest_survey(
+    catalog: Catalog, survey_id: str, map_calls: MapCalls | None = None, parts: int = 1
+) -> IngestReport:
+    """Ingest one survey (idempotent); returns counts, timing and every rejection.
+
+    Dense masks are decoded and stored in ``parts`` calls at a time through ``map_calls``
+    (``map_calls(function, [args, ...])`` -> results, e.g. on a cluster's workers; default: one
+    after another here): storing is most of an ingest with masks (about 25 ms a mask, on
+    Zarr's Python side) and runs on as many processes as it is given."""
     started = time.perf_counter()
     survey = catalog.survey(survey_id)
     root = catalog.storage.root
@@ -389,7 +406,7 @@ def ingest_survey(catalog: Catalog, survey_id: str) -> IngestReport:
     new_ids = {image.image_id for image in new_images}
     points = pd.DataFrame(columns=[*POINT_COLUMNS, "image_id", "origin"])
     if survey.masks is not None and new_images:
-        points = state.import_masks(new_images)
+        points = state.import_masks(new_images, map_calls or _one_after_another, parts)
     if survey.points is not None:
         points = state.read_points(new_ids, point_files)
 
@@ -441,18 +458,16 @@ def mask_stem(name: str) -> str:
     return PurePosixPath(name).with_suffix("").as_posix()
 
 
-def _matched_masks(
+def _matched_members(
     masks: MasksSource,
     targets: Mapping[str, _Target],
-    original: LabelSet,
-    remap: np.ndarray,
     max_bytes: int,
     rejections: list[Rejection],
     *,
     reject_unmatched: bool,
-) -> Iterator[tuple[_Target, np.ndarray, Member]]:
-    """Stream the mask source; yield (image, decoded mask, member) for each mask file whose
-    stem names one of ``targets`` (stem -> image) and whose size matches it."""
+) -> Iterator[tuple[_Target, Member]]:
+    """Stream the mask source; yield (image, member) for each mask file whose stem names one of
+    ``targets`` (stem -> image)."""
     try:
         for item in iter_members(masks.path, max_bytes=max_bytes, suffixes=MASK_SUFFIXES):
             if isinstance(item, Rejection):
@@ -464,21 +479,60 @@ def _matched_masks(
                     reason = "no ingested image with this name"
                     rejections.append(Rejection(masks.path, item.name, None, reason))
                 continue
+            yield target, item
+    except OSError as error:
+        rejections.append(Rejection(masks.path, "", None, f"unreadable mask source ({error})"))
+
+
+@dataclass(frozen=True)
+class _StoredMask:
+    """A mask file stored for an image, with the points drawn from it when the survey asks."""
+
+    target: _Target
+    uri: str
+    points: Points | None
+
+
+@dataclass(frozen=True)
+class _MaskWriter:
+    """Decode mask files, check each against its image's size and store it as ``kind``: a
+    picklable callable, so the files of one ingest can be stored by several processes (one
+    writer per image group, which the store allows)."""
+
+    root: str
+    survey: Survey
+    masks: MasksSource
+    original: LabelSet
+    remap: np.ndarray
+    attrs: dict
+    kind: str
+    sample: SamplePoints | None
+
+    def __call__(self, items: list[tuple[_Target, Member]]) -> list[_StoredMask | Rejection]:
+        """One result per item, in order: what was stored, or why the file was refused."""
+        store = MaskStore(self.root)
+        results: list[_StoredMask | Rejection] = []
+        for target, item in items:
             try:
-                mask = decode_mask(item.data, masks, original, remap, name=item.name)
+                mask = decode_mask(item.data, self.masks, self.original, self.remap, name=item.name)
             except ImageError as error:
-                rejections.append(Rejection(masks.path, item.name, None, error.reason))
+                results.append(Rejection(self.masks.path, item.name, None, error.reason))
                 continue
             if mask.shape != (target.height, target.width):
                 reason = (
                     f"mask is {mask.shape[0]}x{mask.shape[1]} but image {target.name} is "
                     f"{target.height}x{target.width}"
                 )
-                rejections.append(Rejection(masks.path, item.name, None, reason))
+                results.append(Rejection(self.masks.path, item.name, None, reason))
                 continue
-            yield target, mask, item
-    except OSError as error:
-        rejections.append(Rejection(masks.path, "", None, f"unreadable mask source ({error})"))
+            store.write(self.survey.id, target.image_id, mask, None, self.attrs, kind=self.kind)
+            drawn = (
+                None
+                if self.sample is None
+                else sample_points(mask, self.sample.n, self.sample.seed)
+            )
+            results.append(_StoredMask(target, item.uri, drawn))
+        return results
 
 
 def _store_masks(
@@ -492,26 +546,47 @@ def _store_masks(
     *,
     kind: str,
     reject_unmatched: bool,
-) -> Iterator[tuple[_Target, np.ndarray, Member]]:
+    sample: SamplePoints | None = None,
+    map_calls: MapCalls | None = None,
+    parts: int = 1,
+) -> Iterator[_StoredMask]:
     """Write every mask file that matches one of ``targets`` into the mask store as ``kind``
-    (ingested label indices); yield each one once it is stored."""
-    store = MaskStore(catalog.storage.root)
-    attrs = {
-        "method": "imported",
-        "parameters": {"format": masks.format, "source": masks.path},
-        "labelset": labelset,
-    }
-    for target, mask, item in _matched_masks(
+    (ingested label indices); yield each one once it is stored, in the source's order.
+
+    The source is read here, ``MASKS_PER_CALL`` files per call, and ``parts`` calls at a time
+    decode and store them through ``map_calls`` (default: here, one after another)."""
+    writer = _MaskWriter(
+        catalog.storage.root,
+        survey,
         masks,
-        targets,
         original,
         index_remap(original, labelset, survey),
-        catalog.ingest.max_member_bytes,
-        rejections,
+        {
+            "method": "imported",
+            "parameters": {"format": masks.format, "source": masks.path},
+            "labelset": labelset,
+        },
+        kind,
+        sample,
+    )
+    run = map_calls or _one_after_another
+    matched = _matched_members(
+        masks, targets, catalog.ingest.max_member_bytes, rejections,
         reject_unmatched=reject_unmatched,
-    ):
-        store.write(survey.id, target.image_id, mask, None, attrs, kind=kind)
-        yield target, mask, item
+    )  # fmt: skip
+    while batch := list(itertools.islice(matched, MASKS_PER_CALL * parts)):
+        calls = [(batch[part::parts],) for part in range(min(parts, len(batch)))]
+        answers = run(writer, calls)
+        for position in range(len(batch)):
+            result = answers[position % len(calls)][position // len(calls)]
+            if isinstance(result, Rejection):
+                rejections.append(result)
+            else:
+                yield result
+
+
+def _one_after_another(function: Callable[..., T], calls: Sequence[tuple]) -> list[T]:
+    return [function(*args) for args in calls]
 
 
 def _images_frame(survey: Survey, images: list[_NewImage]) -> pd.DataFrame:

@@ -17,6 +17,8 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import pytest
 from distributed import Client, LocalCluster
 
@@ -339,8 +341,6 @@ def test_survey_rule_fits_one_classifier_per_survey_and_reruns_are_cache_hits(
 def test_score_key_follows_the_stored_masks_keys_and_the_ground_truth(tmp_path):
     from types import SimpleNamespace
 
-    import numpy as np
-
     from plas_flows.evaluate import _score_key
 
     store = MaskStore(tmp_path)
@@ -362,3 +362,48 @@ def test_score_key_follows_the_stored_masks_keys_and_the_ground_truth(tmp_path):
     assert changed != first
     store.write(SURVEY, "a", mask, None, {"method": "imported"}, kind="ground_truth")
     assert _score_key(None, parameters) != changed  # new ground truth is scored again
+
+
+def test_ingest_on_a_worker_stores_masks_on_every_worker_as_in_process(
+    tmp_path, suim_dir, scheduler
+):
+    from distributed import get_task_stream
+
+    from plas.ingest import ingest_survey
+
+    roots = {}
+    for where in ("here", "cluster"):
+        catalog_path = write_catalog(tmp_path / where, suim_dir, n_images=5)
+        broken = sorted((tmp_path / where / "masks").glob("*.bmp"))[2]
+        broken.write_bytes(b"not an image")
+        catalog = load_catalog(catalog_path)
+        if where == "here":
+            report = ingest_survey(catalog, SURVEY)
+        else:  # as the ingest task runs it: on a worker, its masks stored by both workers
+            with get_task_stream(scheduler) as stream:
+                future = scheduler.submit(
+                    ingest_survey, catalog, SURVEY, runtime.run_from_task, 2, pure=False
+                )
+                report = future.result()
+            writers = {t["worker"] for t in stream.data if "ingest_survey" not in t["key"]}
+            assert len(writers) == 2, stream.data
+        assert (report.images_added, report.masks_added) == (5, 4)
+        roots[where] = catalog.storage.root
+
+    def contents(root: str):
+        store = MaskStore(root)
+        images = parquet.read_images(root, SURVEY).sort_values("name")
+        masks = {
+            name: store.read(SURVEY, image_id, kind="ground_truth")[0].tobytes()
+            for name, image_id in zip(images["name"], images["image_id"])
+            if store.has(SURVEY, image_id, kind="ground_truth")
+        }
+        points = parquet.read_points(root, SURVEY)[["image_id", "row", "column", "class_index"]]
+        reasons = sorted(parquet.read_quarantine(root, SURVEY)["reason"])
+        return masks, points.reset_index(drop=True), reasons, list(images["mask_uri"].isna())
+
+    here, cluster = contents(roots["here"]), contents(roots["cluster"])
+    assert here[0] == cluster[0] and len(here[0]) == 4
+    pd.testing.assert_frame_equal(here[1], cluster[1])  # the same points, in the same order
+    assert here[2] == cluster[2] and len(here[2]) == 2  # the bad mask once, its image once
+    assert here[3] == cluster[3]
