@@ -46,6 +46,9 @@ PAPER_ENSEMBLE: tuple[MemberConfig, ...] = (
 )
 
 
+UnlabelledRule = Literal["similarity", "features", "graph", "survey"]
+
+
 class EngineConfig(Strict):
     """Stage One settings shared by every ensemble member."""
 
@@ -84,13 +87,15 @@ class EngineConfig(Strict):
         description="'auto': the members' conflict weights follow the points per image "
         "(plas.engine.density); 'fixed': the weights as configured, at every density",
     )
-    unlabelled_rule: Literal["similarity", "features", "graph", "survey"] = Field(
+    unlabelled_rule: UnlabelledRule | Literal["auto"] = Field(
         "similarity",
         description="how a segment without points picks its class: 'similarity', the most "
         "similar labelled segment by the membership kernel on [X, T]; 'features', the nearest "
         "labelled segment by T alone (the authors' code); 'graph', the class a random walk over "
         "touching, similar segments reaches first; 'survey', that kernel's class evidence "
-        "combined with a classifier fitted on every labelled point of the survey",
+        "combined with a classifier fitted on every labelled point of the survey; 'auto', each "
+        "survey picks a rule and a conflict factor on held-out points of its own "
+        "(PropagationConfig.auto, plas.engine.auto)",
     )
     survey_weight: float = Field(
         0.5, ge=0, description="'survey' rule: weight of the survey classifier's log-probability"
@@ -111,10 +116,44 @@ class EngineConfig(Strict):
     seed: int = 0
 
 
+class AutoConfig(Strict):
+    """``unlabelled_rule: auto``: the candidates a survey chooses among, and how much of its own
+    points it holds out to choose (:mod:`plas.engine.auto`)."""
+
+    rules: tuple[UnlabelledRule, ...] = Field(
+        ("similarity", "features", "graph", "survey"),
+        min_length=1,
+        description="candidate unlabelled rules; a tie goes to the one listed first",
+    )
+    conflict_factors: tuple[float, ...] = Field(
+        (1.0, 0.01),
+        min_length=1,
+        description="candidate factors on every member's conflict weight, each at every "
+        "density (the chosen one replaces the density schedule); a tie goes to the first",
+    )
+    held_out_fraction: float = Field(
+        0.25, gt=0, le=0.5, description="share of each sampled image's points held out"
+    )
+    max_images: int = Field(
+        8,
+        ge=1,
+        description="images (seeded sample of those with two points or more) propagated per "
+        "candidate factor: bounds auto's cost per survey",
+    )
+    classifier_images: int = Field(
+        64,
+        ge=0,
+        description="'survey' candidate: images outside the sample whose points also fit its "
+        "classifier (the run's own classifier uses every image)",
+    )
+    seed: int = 0
+
+
 class PropagationConfig(Strict):
     """What :func:`plas.propagate` needs: engine settings plus the ensemble members."""
 
     engine: EngineConfig = EngineConfig()
+    auto: AutoConfig = AutoConfig()
     ensemble: bool = True
     members: tuple[MemberConfig, ...] = PAPER_ENSEMBLE
     single: MemberConfig = MemberConfig()

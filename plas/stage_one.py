@@ -22,6 +22,7 @@ import pandas as pd
 from plas.cache_keys import cache_key
 from plas.catalog import Catalog
 from plas.config import PropagationConfig
+from plas.engine.auto import AutoChoice
 from plas.engine.result import PropagationResult
 from plas.engine.survey import SurveyClassifier
 from plas.labels.labelset import LabelSet
@@ -76,15 +77,47 @@ def mask_key(
     return cache_key("mask", image_id, config, weights_sha256, *arrays)
 
 
-def mask_attributes(config: PropagationConfig, labelset: LabelSet) -> dict[str, Any]:
-    """Provenance stored with every propagated mask (the store adds the code version)."""
+def mask_attributes(
+    config: PropagationConfig, labelset: LabelSet, auto: AutoChoice | None = None
+) -> dict[str, Any]:
+    """Provenance stored with every propagated mask (the store adds the code version); with
+    ``auto``, what the survey chose (``config`` is then the chosen configuration)."""
     from plas.store.masks import labelset_attrs
 
-    return {
+    attrs = {
         "method": "plas-ensemble" if config.ensemble else "plas-single",
         "parameters": config.model_dump(mode="json"),
         "labelset": labelset_attrs(labelset),
     }
+    return attrs if auto is None else {**attrs, "auto": auto.to_json()}
+
+
+def record_estimate(root: str, survey: str, choice: AutoChoice, settings_key: str) -> None:
+    """What the survey chose and the accuracy its masks can expect, in the catalogue's
+    estimates table (:func:`plas.store.parquet.read_estimates`)."""
+    from plas.store.parquet import write_estimate
+
+    estimate = choice.estimate
+    write_estimate(
+        root,
+        survey,
+        {
+            "settings_key": settings_key,
+            "rule": choice.chosen.rule,
+            "conflict_factor": choice.chosen.conflict_factor,
+            "images": len(choice.image_ids),
+            "held_out_points": choice.held_out_points,
+            "points_per_image": estimate.points_per_image,
+            "given_per_image": estimate.given_per_image,
+            "thinned_per_image": estimate.thinned_per_image,
+            "accuracy_given": estimate.accuracy_given,
+            "recall_given": estimate.recall_given,
+            "accuracy_thinned": estimate.accuracy_thinned,
+            "recall_thinned": estimate.recall_thinned,
+            "estimated_accuracy": estimate.accuracy,
+            "estimated_class_recall": estimate.class_recall,
+        },
+    )
 
 
 def survey_jobs(catalog: Catalog, survey: str) -> list[ImageJob]:
@@ -105,8 +138,9 @@ def survey_jobs(catalog: Catalog, survey: str) -> list[ImageJob]:
         image_points = Points(*(rows[c].to_numpy(np.int32) for c in POINT_COLUMNS))
         key = mask_key(image.image_id, image_points, config, weights_sha256)
         jobs.append(ImageJob(image.image_id, image.name, image.uri, image_points, key))
-    if config.engine.unlabelled_rule == "survey":
-        # Every mask then depends on every image's points (through the survey classifier).
+    if config.engine.unlabelled_rule in ("survey", "auto"):
+        # Every mask then depends on every image's points (through the survey classifier, or
+        # through the setting the survey's points chose).
         evidence = survey_evidence_key(jobs)
         jobs = [replace(job, key=cache_key("mask", job.key, evidence)) for job in jobs]
     return jobs
@@ -155,6 +189,66 @@ def fit_jobs_classifier(
     if not features:
         raise ValueError("no readable image with points to fit the survey classifier on")
     return fit_survey_classifier(np.concatenate(features), np.concatenate(classes), num_classes)
+
+
+def auto_settings_key(jobs: Sequence[ImageJob]) -> str:
+    """What ``unlabelled_rule: auto`` chooses from: every image and its points (the job keys,
+    which hold the configuration), so a grown or relabelled survey chooses again."""
+    return cache_key("auto-settings", sorted(job.key for job in jobs))
+
+
+def choose_jobs_settings(
+    jobs: Sequence[ImageJob],
+    config: PropagationConfig,
+    num_classes: int,
+    *,
+    encoder: Any,
+    device: str = "cpu",
+) -> AutoChoice:
+    """``unlabelled_rule: auto`` for a survey's jobs: :func:`plas.engine.auto.choose_settings`
+    on a seeded sample of its readable images, the ``survey`` candidate's classifier also fitted
+    on the points of up to ``config.auto.classifier_images`` other images. Reads the jobs' images
+    and points only (never a dense mask); unreadable images are skipped, left to
+    :func:`propagate_jobs` to quarantine. Raises ValueError when no image has two points."""
+    from plas.engine.auto import choose_settings, sample_order
+    from plas.engine.survey import point_features
+
+    auto = config.auto
+    ids, counts = [job.image_id for job in jobs], [len(job.points) for job in jobs]
+    ranked = [jobs[i] for i in sample_order(ids, counts, auto.seed)]
+    sample = _readable(ranked, auto.max_images)
+    if not sample:
+        raise ValueError("auto: no readable image with two points or more in the survey")
+    classifier_points = None
+    if "survey" in auto.rules and auto.classifier_images:
+        sampled = {job.image_id for job, _ in sample}
+        others = [jobs[i] for i in sample_order(ids, counts, auto.seed, minimum=1)]
+        extra = _readable([j for j in others if j.image_id not in sampled], auto.classifier_images)
+        if extra:
+            classifier_points = point_features(
+                [image for _, image in extra], [job.points for job, _ in extra], config.engine,
+                encoder, device,
+            )  # fmt: skip
+    return choose_settings(
+        [image for _, image in sample], [job.points for job, _ in sample],
+        [job.image_id for job, _ in sample], config, num_classes, encoder=encoder,
+        device=device, classifier_points=classifier_points,
+    )  # fmt: skip
+
+
+def _readable(jobs: Sequence[ImageJob], limit: int) -> list[tuple[ImageJob, np.ndarray]]:
+    """The first ``limit`` jobs whose image can be read, with their pixels."""
+    from plas.images import ImageError, read_image
+
+    found = []
+    for job in jobs:
+        if len(found) == limit:
+            break
+        try:
+            found.append((job, read_image(job.uri, name=job.uri)))
+        except (ImageError, FileNotFoundError):
+            continue
+    return found
 
 
 @dataclass(frozen=True)

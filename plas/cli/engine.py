@@ -79,10 +79,11 @@ def _register_propagate(subparsers: argparse._SubParsersAction) -> None:
         help="auto: the conflict weight follows the points per image (default); fixed: never",
     )  # fmt: skip
     parser.add_argument(
-        "--unlabelled-rule", choices=("similarity", "features", "graph", "survey"),
+        "--unlabelled-rule", choices=("similarity", "features", "graph", "survey", "auto"),
         default="similarity",
         help="how superpixels without points pick a class; 'graph' walks over touching, similar "
-        "superpixels; 'survey' first fits a classifier on every point of every image given",
+        "superpixels; 'survey' first fits a classifier on every point of every image given; "
+        "'auto' picks a rule and conflict factor on held-out points of the images given",
     )  # fmt: skip
     parser.add_argument("--overwrite", action="store_true", help="replace existing masks")
     parser.add_argument(
@@ -287,6 +288,20 @@ def _propagate_in_batches(
     jobs = [ImageJob(name, name, str(matched[name]), by_image[name]) for name in todo]
     palette = palette_for(labelset)
     sink = PngFolder(args.out, args.overwrite, colour_out=args.color_out, palette=palette)
+    if config.engine.unlabelled_rule == "auto":
+        from plas.stage_one import choose_jobs_settings
+
+        choice = choose_jobs_settings(jobs, config, len(labelset), encoder=encoder, device=device)
+        config = choice.chosen.apply(config)
+        estimate = choice.estimate
+        print(
+            f"auto chose {choice.chosen.rule}, conflict factor {choice.chosen.conflict_factor:g} "
+            f"on {choice.held_out_points} held-out points of {len(choice.image_ids)} images; "
+            f"expected point accuracy {100 * estimate.accuracy:.1f} %, mean class recall "
+            f"{100 * estimate.class_recall:.1f} % at {estimate.points_per_image:.1f} points "
+            "per image",
+            file=sys.stderr,
+        )
     classifier = None
     if config.engine.unlabelled_rule == "survey":
         print(f"fitting the survey classifier on the points of {len(jobs)} images", file=sys.stderr)

@@ -85,6 +85,11 @@ def propagate(
     batch_size = default_batch_size(device) if batch_size is None else batch_size
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if config.engine.unlabelled_rule == "auto":
+        raise ValueError(
+            "unlabelled_rule 'auto' is a survey's choice, not a rule: resolve it first with "
+            "plas.engine.auto.choose_settings (the flows and plas.stage_one do)"
+        )
     if config.engine.unlabelled_rule == "survey" and survey_classifier is None:
         raise ValueError(
             "unlabelled_rule 'survey' needs a survey_classifier: fit one on the survey's points "

@@ -7,6 +7,7 @@ Layout under the storage root (hive-partitioned by survey, so DuckDB/pandas/pyar
     catalog/points/survey=<id>/part-...parquet
     catalog/labelsets/survey=<id>/labelset.parquet      (replaced on each ingest)
     catalog/quarantine/survey=<id>/part-...parquet
+    catalog/estimates/survey=<id>/estimate.parquet      (replaced by each ``auto`` choice)
 
 Every file carries an explicit schema with ``plas.table`` and ``plas.schema_version`` in its
 metadata. Files are written under a dot-name and then renamed, so readers (which skip dot-files)
@@ -95,11 +96,34 @@ QUARANTINE_SCHEMA = _schema(
         pa.field("recorded_at", _TIME),
     ],
 )
+# What ``unlabelled_rule: auto`` chose for a survey and the accuracy its masks can expect
+# (plas.engine.auto): one row per survey, replaced by each run that chooses.
+ESTIMATES_SCHEMA = _schema(
+    "estimates",
+    [
+        pa.field("settings_key", pa.string(), nullable=False),  # the choice's cache key
+        pa.field("rule", pa.string(), nullable=False),
+        pa.field("conflict_factor", pa.float64(), nullable=False),
+        pa.field("images", pa.int32(), nullable=False),  # sampled images
+        pa.field("held_out_points", pa.int32(), nullable=False),
+        pa.field("points_per_image", pa.float64(), nullable=False),  # the density estimated at
+        pa.field("given_per_image", pa.float64(), nullable=False),
+        pa.field("thinned_per_image", pa.float64(), nullable=False),
+        pa.field("accuracy_given", pa.float64(), nullable=False),  # measured, held-out points
+        pa.field("recall_given", pa.float64(), nullable=False),
+        pa.field("accuracy_thinned", pa.float64(), nullable=False),
+        pa.field("recall_thinned", pa.float64(), nullable=False),
+        pa.field("estimated_accuracy", pa.float64(), nullable=False),  # at points_per_image
+        pa.field("estimated_class_recall", pa.float64(), nullable=False),
+        pa.field("recorded_at", _TIME),
+    ],
+)
 SCHEMAS = {
     "images": IMAGES_SCHEMA,
     "points": POINTS_SCHEMA,
     "labelsets": LABELSETS_SCHEMA,
     "quarantine": QUARANTINE_SCHEMA,
+    "estimates": ESTIMATES_SCHEMA,
 }
 
 
@@ -266,3 +290,16 @@ def append_quarantine(root: str | Path, survey: str, rejections: Iterable[Reject
         )
         write_part(root, "quarantine", survey, frame)
     return len(fresh)
+
+
+def write_estimate(root: str | Path, survey: str, row: dict[str, object]) -> None:
+    """Replace ``survey``'s row of the estimates table (``ESTIMATES_SCHEMA``'s columns but
+    ``recorded_at``)."""
+    frame = pd.DataFrame([{**row, "recorded_at": now()}])
+    write_part(root, "estimates", survey, frame, name="estimate.parquet")
+
+
+def read_estimates(root: str | Path, survey: str | None = None) -> pd.DataFrame:
+    """What ``auto`` chose per survey and the accuracy its masks can expect: the columns of
+    ``ESTIMATES_SCHEMA`` and ``survey``; empty if no survey chose."""
+    return read_table(root, "estimates", survey)
