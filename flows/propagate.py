@@ -29,13 +29,16 @@ from pydantic import BaseModel
 
 from plas.catalog import Catalog, load_catalog
 from plas.config import PropagationConfig
+from plas.engine.auto import AutoChoice
 from plas.engine.survey import SurveyClassifier
 from plas.stage_one import (
     ImageJob,
     ImageOutcome,
+    auto_settings_key,
     fit_jobs_classifier,
     mask_attributes,
     quarantine_outcomes,
+    record_estimate,
     survey_evidence_key,
     survey_jobs,
     unstored_jobs,
@@ -45,7 +48,13 @@ from plas.store.masks import MaskStore
 from plas_flows import runtime
 from plas_flows.params import PropagateParams
 from plas_flows.retry import is_transient, transient_retries
-from plas_flows.worker import EncoderPlugin, Shard, plugin_name, propagate_shard
+from plas_flows.worker import (
+    EncoderPlugin,
+    Shard,
+    choose_survey_settings,
+    plugin_name,
+    propagate_shard,
+)
 
 # Prefect threads that wait on Dask futures; more than any cluster here has task slots, so Dask,
 # not the thread pool, decides what runs when.
@@ -65,6 +74,7 @@ class PropagationSummary(BaseModel):
     no_points: int
     seconds: float
     engine_seconds_per_image: float
+    auto: dict[str, Any] | None = None  # unlabelled_rule auto: the choice and the estimate
 
 
 @task(
@@ -106,6 +116,28 @@ def fit_survey_classifier_task(
     return fit_jobs_classifier(jobs, config, num_classes, encoder=build_encoder(config.engine))
 
 
+def _settings_cache_key(context: Any, parameters: dict[str, Any]) -> str:
+    return auto_settings_key(parameters["jobs"])
+
+
+@task(
+    name="choose-survey-settings",
+    cache_policy=CacheKeyFnPolicy(cache_key_fn=_settings_cache_key),
+    persist_result=True,
+    retries=2,
+    retry_condition_fn=is_transient,
+)
+def choose_survey_settings_task(
+    jobs: list[ImageJob], config: PropagationConfig, num_classes: int, device: str
+) -> AutoChoice:
+    """``unlabelled_rule: auto``: the survey's setting from held-out points of its own, once per
+    survey (cached by every image and point, as the classifier step is), on a worker."""
+    (choice,) = runtime.run_on_cluster(
+        choose_survey_settings, [(jobs, config, num_classes, device)]
+    )
+    return choice
+
+
 def make_shards(
     catalog: Catalog,
     survey: str,
@@ -113,11 +145,15 @@ def make_shards(
     batch_size: int,
     overwrite: bool = False,
     survey_classifier: SurveyClassifier | None = None,
+    auto: AutoChoice | None = None,
 ) -> list[Shard]:
+    """Shards of ``batch_size`` jobs; with ``auto``, under the configuration the survey chose."""
     root = catalog.storage.root
     labelset = parquet.read_labelset(root, survey)
     config = catalog.propagation_for(survey, labelset)
-    attrs = mask_attributes(config, labelset)
+    if auto is not None:
+        config = auto.chosen.apply(config)
+    attrs = mask_attributes(config, labelset, auto)
     return [
         Shard(
             survey=survey,
@@ -150,33 +186,40 @@ def propagate(catalog: Catalog, params: PropagateParams) -> PropagationSummary:
     started = time.perf_counter()
     jobs = survey_jobs(catalog, params.survey)
     batch_size = params.batch_size or catalog.compute.batch_size
-    classifier = None
-    labelset = parquet.read_labelset(catalog.storage.root, params.survey)
+    root = catalog.storage.root
+    labelset = parquet.read_labelset(root, params.survey)
     config = catalog.propagation_for(params.survey, labelset)
-    if config.engine.unlabelled_rule == "survey":
-        fit = fit_survey_classifier_task.with_options(
-            result_storage=runtime.result_storage(catalog.storage.root),
-            refresh_cache=params.refresh_cache,
-        )
-        classifier = fit(jobs, config, len(labelset))
-    MaskStore(catalog.storage.root).prepare(params.survey, labelset)
-    pending = (
-        jobs if params.refresh_cache else unstored_jobs(catalog.storage.root, params.survey, jobs)
-    )
-    shards = make_shards(
-        catalog, params.survey, pending, batch_size, overwrite=params.refresh_cache,
-        survey_classifier=classifier,
-    )  # fmt: skip
-    progress = create_progress_artifact(
-        0.0,
-        key=f"propagation-{_artifact_slug(params.survey)}",
-        description=f"{params.survey}: shards done",
-    )
     outcomes: list[ImageOutcome] = []
     failures: list[str] = []
     with runtime.dask_client(
         catalog.compute.scheduler_address, catalog.compute.n_workers
     ) as client:
+        choice = None
+        if config.engine.unlabelled_rule == "auto":
+            choose = choose_survey_settings_task.with_options(
+                result_storage=runtime.result_storage(root), refresh_cache=params.refresh_cache
+            )
+            choice = choose(jobs, config, len(labelset), catalog.compute.device)
+            config = choice.chosen.apply(config)
+            record_estimate(root, params.survey, choice, auto_settings_key(jobs))
+            _publish_choice(params.survey, choice)
+        classifier = None
+        if config.engine.unlabelled_rule == "survey":
+            fit = fit_survey_classifier_task.with_options(
+                result_storage=runtime.result_storage(root), refresh_cache=params.refresh_cache
+            )
+            classifier = fit(jobs, config, len(labelset))
+        MaskStore(root).prepare(params.survey, labelset)
+        pending = jobs if params.refresh_cache else unstored_jobs(root, params.survey, jobs)
+        shards = make_shards(
+            catalog, params.survey, pending, batch_size, overwrite=params.refresh_cache,
+            survey_classifier=classifier, auto=choice,
+        )  # fmt: skip
+        progress = create_progress_artifact(
+            0.0,
+            key=f"propagation-{_artifact_slug(params.survey)}",
+            description=f"{params.survey}: shards done",
+        )
         register_encoder_plugin(client, shards, catalog.compute.device)
         resources = runtime.gpu_resources(client)
         futures = [
@@ -192,7 +235,7 @@ def propagate(catalog: Catalog, params: PropagateParams) -> PropagationSummary:
             update_progress_artifact(progress, 100.0 * done / len(shards))
     quarantine_outcomes(catalog.storage.root, params.survey, outcomes)
     MaskStore(catalog.storage.root).compact_index()
-    summary = _summarise(params.survey, jobs, shards, outcomes, started)
+    summary = _summarise(params.survey, jobs, shards, outcomes, started, choice)
     _publish_table(summary)
     logger.info("propagation of %s: %s", params.survey, summary.model_dump())
     if failures:
@@ -215,7 +258,7 @@ def register_encoder_plugin(client: Any, shards: list[Shard], device: str) -> No
     client.register_plugin(EncoderPlugin(shards[0].config.engine, threads, device), name=name)
 
 
-def _summarise(survey, jobs, shards, outcomes, started) -> PropagationSummary:
+def _summarise(survey, jobs, shards, outcomes, started, choice) -> PropagationSummary:
     """Images not sent to any shard were already stored under their key."""
     counts = Counter(o.status for o in outcomes)
     computed = [o.seconds for o in outcomes if o.status == "computed"]
@@ -230,6 +273,7 @@ def _summarise(survey, jobs, shards, outcomes, started) -> PropagationSummary:
         no_points=counts["no_points"],
         seconds=time.perf_counter() - started,
         engine_seconds_per_image=float(np.mean(computed)) if computed else 0.0,
+        auto=None if choice is None else choice.to_json(),
     )
 
 
@@ -251,6 +295,35 @@ def _publish_table(summary: PropagationSummary) -> None:
         [row],
         key=f"survey-{_artifact_slug(summary.survey)}",
         description=f"Propagation of {summary.survey}",
+    )
+
+
+def _publish_choice(survey: str, choice: AutoChoice) -> None:
+    """What ``auto`` chose, every candidate's held-out scores, and the accuracy the survey's
+    masks can expect, as a table artifact (one row per candidate, the chosen one marked)."""
+    estimate = choice.estimate
+    rows = [
+        {
+            "rule": score.candidate.rule,
+            "conflict factor": score.candidate.conflict_factor,
+            "held-out accuracy": round(100 * score.accuracy, 1),
+            "held-out class recall": round(100 * score.class_recall, 1),
+            "chosen": score.candidate == choice.chosen,
+        }
+        for score in choice.scores
+    ]
+    create_table_artifact(
+        rows,
+        key=f"auto-{_artifact_slug(survey)}",
+        description=(
+            f"{survey}: {choice.chosen.rule}, conflict factor {choice.chosen.conflict_factor:g}, "
+            f"chosen on {choice.held_out_points} held-out points of {len(choice.image_ids)} "
+            f"images (measured from {estimate.given_per_image:.1f} points per image). Expected "
+            f"at the survey's {estimate.points_per_image:.1f} points per image: point accuracy "
+            f"{100 * estimate.accuracy:.1f} %, mean class recall "
+            f"{100 * estimate.class_recall:.1f} % (extrapolated in log density from "
+            f"{estimate.thinned_per_image:.1f} and {estimate.given_per_image:.1f} points)"
+        ),
     )
 
 

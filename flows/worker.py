@@ -15,8 +15,15 @@ from distributed import WorkerPlugin, get_worker
 
 from plas.cache_keys import cache_key
 from plas.config import EngineConfig, PropagationConfig
+from plas.engine.auto import AutoChoice
 from plas.engine.survey import SurveyClassifier
-from plas.stage_one import ImageJob, ImageOutcome, SurveyStore, propagate_jobs
+from plas.stage_one import (
+    ImageJob,
+    ImageOutcome,
+    SurveyStore,
+    choose_jobs_settings,
+    propagate_jobs,
+)
 
 
 @dataclass(frozen=True)
@@ -95,3 +102,16 @@ def propagate_shard(shard: Shard) -> list[ImageOutcome]:
         shard.jobs, shard.config, sink, encoder=plugin.encoder, device=plugin.device,
         survey_classifier=shard.survey_classifier,
     )  # fmt: skip
+
+
+def choose_survey_settings(
+    jobs: list[ImageJob], config: PropagationConfig, num_classes: int, device: str = "auto"
+) -> AutoChoice:
+    """``unlabelled_rule: auto`` for one survey, on a worker (or in-process without a cluster),
+    with the encoder and threads a shard would get there."""
+    plugin = EncoderPlugin(config.engine, device=device)
+    plugin.setup(None)
+    plugin.claim_threads()
+    return choose_jobs_settings(
+        jobs, config, num_classes, encoder=plugin.encoder, device=plugin.device
+    )

@@ -334,3 +334,66 @@ def test_survey_rule_fits_one_classifier_per_survey_and_reruns_are_cache_hits(
     grown = propagate_survey(params)
     assert grown.images == 4 and grown.computed == 4
     assert_one_intact_mask_per_image(catalog)
+
+
+def choose_task_states() -> list[str]:
+    """State names of every choose-survey-settings task run so far, oldest first."""
+    from prefect import get_client
+    from prefect.client.schemas.filters import TaskRunFilter, TaskRunFilterName
+    from prefect.client.schemas.sorting import TaskRunSort
+
+    with get_client(sync_client=True) as client:
+        runs = client.read_task_runs(
+            task_run_filter=TaskRunFilter(name=TaskRunFilterName(like_="choose-survey-settings")),
+            sort=TaskRunSort.EXPECTED_START_TIME_ASC,
+        )
+    return [run.state.name for run in runs]
+
+
+def test_auto_chooses_once_per_survey_records_it_and_a_grown_survey_chooses_again(
+    tmp_path, suim_dir, prefect_api, scheduler
+):
+    """``unlabelled_rule: auto``: one cached choice per survey before propagation, in the mask
+    attributes, the run summary and the catalogue's estimates table; a grown survey chooses
+    again (and, as with the 'survey' rule, recomputes every mask)."""
+    from plas.stage_one import auto_settings_key, survey_jobs
+
+    catalog = write_catalog(tmp_path, suim_dir, n_images=3, points=24)
+    text = catalog.read_text().replace(
+        "max_steps: 10}", "max_steps: 10, unlabelled_rule: auto}\n  auto: {max_images: 2}"
+    )
+    catalog.write_text(text)
+    ingest(catalog)
+    params = PropagateParams(catalog=str(catalog), survey=SURVEY)
+    before = len(choose_task_states())
+
+    first = propagate_survey(params)
+    assert first.computed == 3 and first.auto is not None
+    chosen = first.auto["rule"]
+    assert chosen in ("similarity", "features", "graph", "survey")
+    assert 0 <= first.auto["estimate"]["accuracy"] <= 1
+    root = load_catalog(catalog).storage.root
+    image_id = parquet.read_images(root, SURVEY)["image_id"].iloc[0]
+    attrs = MaskStore(root).attrs(SURVEY, image_id)
+    assert attrs["auto"] == first.auto
+    assert attrs["parameters"]["engine"]["unlabelled_rule"] == chosen  # the resolved setting
+    (estimate,) = parquet.read_estimates(root, SURVEY).itertuples(index=False)
+    key = auto_settings_key(survey_jobs(load_catalog(catalog), SURVEY))
+    assert (estimate.rule, estimate.settings_key) == (chosen, key)
+    assert estimate.estimated_accuracy == first.auto["estimate"]["accuracy"]
+    written = stored(catalog)
+
+    second = propagate_survey(params)
+    assert second.computed == 0 and second.already_stored == 3
+    assert second.auto == first.auto and stored(catalog) == written
+    assert choose_task_states()[before:] == ["Completed", "Cached"]
+
+    add_images(tmp_path, suim_dir, suim_names(suim_dir)[3:4])
+    ingest(catalog)
+    grown = propagate_survey(params)
+    assert grown.images == 4 and grown.computed == 4
+    assert choose_task_states()[before:] == ["Completed", "Cached", "Completed"]
+    (estimate,) = parquet.read_estimates(root, SURVEY).itertuples(index=False)
+    assert estimate.settings_key == auto_settings_key(survey_jobs(load_catalog(catalog), SURVEY))
+    assert estimate.settings_key != key
+    assert_one_intact_mask_per_image(catalog)
