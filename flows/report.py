@@ -86,7 +86,9 @@ def _overlay_lines(catalog: Catalog, survey: str) -> list[str]:
     root = catalog.storage.root
     store = MaskStore(catalog.storage.root)
     images = parquet.read_images(root, survey).sort_values("name")
-    points = parquet.read_points(root, survey)
+    points = parquet.read_table(
+        root, "points", survey, ["image_id", "row", "column", "class_index"]
+    )
     labelset: LabelSet = parquet.read_labelset(root, survey)
     palette = palette_for(labelset)
     lines = []

@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
-import pandas as pd
 
 from plas.cache_keys import cache_key
 from plas.catalog import Catalog
@@ -97,16 +96,21 @@ def survey_jobs(catalog: Catalog, survey: str) -> list[ImageJob]:
 
     root = catalog.storage.root
     images = parquet.read_images(root, survey).sort_values("name")
-    points = parquet.read_points(root, survey)
+    # Only the columns a job needs, grouped in NumPy: a pandas frame per image (with the label
+    # codes and annotators) held the flow 80 MB more at 1,000 images of 100 points.
+    points = parquet.read_table(root, "points", survey, ["image_id", *POINT_COLUMNS])
     config = catalog.propagation_for(survey, parquet.read_labelset(root, survey))
     weights = config.engine.weights
     weights_sha256 = None if weights is None else file_sha256(weights)
-    by_image = dict(tuple(points.groupby("image_id", sort=False)))
-    empty = pd.DataFrame({column: [] for column in POINT_COLUMNS})
+    image_ids = points["image_id"].to_numpy()
+    order = np.argsort(image_ids, kind="stable")  # each image's points in table order
+    values = points[list(POINT_COLUMNS)].to_numpy(np.int32)[order]
+    grouped_ids, starts = np.unique(image_ids[order], return_index=True)
+    bounds = dict(zip(grouped_ids, zip(starts, [*starts[1:], len(order)], strict=True)))
     jobs = []
     for image in images.itertuples(index=False):
-        rows = by_image.get(image.image_id, empty)
-        image_points = Points(*(rows[c].to_numpy(np.int32) for c in POINT_COLUMNS))
+        start, stop = bounds.get(image.image_id, (0, 0))
+        image_points = Points(*(values[start:stop, c].copy() for c in range(len(POINT_COLUMNS))))
         key = mask_key(image.image_id, image_points, config, weights_sha256)
         jobs.append(ImageJob(image.image_id, image.name, image.uri, image_points, key))
     if config.engine.unlabelled_rule == "survey":

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import datetime as dt
 import uuid
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import fsspec
@@ -146,11 +146,14 @@ def write_part(
     return final
 
 
-def read_table(root: str | Path, table: str, survey: str | None = None) -> pd.DataFrame:
-    """All parts of ``table`` (optionally one survey) with a ``survey`` column; empty if none."""
+def read_table(
+    root: str | Path, table: str, survey: str | None = None, columns: Sequence[str] | None = None
+) -> pd.DataFrame:
+    """All parts of ``table`` (optionally one survey) with a ``survey`` column, or only
+    ``columns``; empty if none."""
     fs, folder = table_dir(root, table)
     partitions = pa.schema([("survey", pa.string())])
-    return read_partitioned(fs, folder, SCHEMAS[table], partitions, {"survey": survey})
+    return read_partitioned(fs, folder, SCHEMAS[table], partitions, {"survey": survey}, columns)
 
 
 def read_partitioned(
@@ -159,15 +162,17 @@ def read_partitioned(
     schema: pa.Schema,
     partitions: pa.Schema,
     equal: dict[str, str | None],
+    columns: Sequence[str] | None = None,
 ) -> pd.DataFrame:
     """Every part under a hive-partitioned ``folder`` (``schema`` plus the ``partitions``
-    columns), keeping the rows whose columns equal the values in ``equal`` that are not None;
-    an empty frame of those columns if the folder does not exist."""
+    columns, or only ``columns``), keeping the rows whose columns equal the values in ``equal``
+    that are not None; an empty frame of those columns if the folder does not exist."""
     full = schema
     for partition in partitions:
         full = full.append(partition)
     if fs.get_file_info(folder).type != pafs.FileType.Directory:
-        return full.empty_table().to_pandas()
+        empty = full.empty_table()
+        return (empty if columns is None else empty.select(list(columns))).to_pandas()
     dataset = ds.dataset(
         folder,
         schema=full,
@@ -180,7 +185,8 @@ def read_partitioned(
         if value is not None:
             term = ds.field(column) == value
             where = term if where is None else where & term
-    return dataset.to_table(filter=where).to_pandas()
+    columns = None if columns is None else list(columns)
+    return dataset.to_table(columns=columns, filter=where).to_pandas()
 
 
 def read_images(root: str | Path, survey: str | None = None) -> pd.DataFrame:
