@@ -15,7 +15,10 @@ mean +- std of mIoU over draws. Rows:
 - ``plas density (cv)``: the conflict factor chosen per fold from ``--factors``;
 - ``plas density+rule (cv)``: factor and unlabelled rule chosen per fold;
 - ``plas shipped``: the schedule in plas/engine/density.py with the default rule (fitted on all
-  folds, so it is not an honest estimate; the cv rows are).
+  folds, so it is not an honest estimate; the cv rows are);
+- ``plas auto`` (``--auto``): each fold is a survey that chooses its rule and conflict factor
+  on held-out points of its own (``unlabelled_rule: auto``, plas.engine.auto; it never sees a
+  dense mask, so it needs no other fold), with its estimated accuracy against the measured one.
 
 A second table gives the IoU of the ``RAREST`` rarest classes (by pixels over all tiles) per
 row, so that a mean that rises while a rare class is erased shows.
@@ -26,6 +29,7 @@ Moorea CoralNet export (half of each image's points in, the other half scored, t
 
     python bench/stage_one_cv.py                         # the full table (long: about an hour)
     python bench/stage_one_cv.py --points 10 --draws 2 --limit 8   # smoke test
+    python bench/stage_one_cv.py --auto --points 10,25 --draws 3   # auto against plas fixed
 """
 
 from __future__ import annotations
@@ -52,13 +56,14 @@ from plas.baselines.multilevel import (
 from plas.baselines.registry import MethodRegistry
 from plas.cache_keys import stable_hash
 from plas.config import PropagationConfig
+from plas.engine.auto import choose_settings, sample_order
 from plas.engine.density import conflict_scale
 from plas.engine.ensemble import vote
 from plas.engine.features import FullResolutionFeatures, build_encoder, pixel_features
 from plas.engine.grid import grid_for
 from plas.engine.pipeline import propagate
 from plas.engine.propagate import segment_classes
-from plas.engine.survey import fit_survey_classifier
+from plas.engine.survey import fit_survey_classifier, point_features
 from plas.images import read_image
 from plas.labels.labelset import read_labelset
 from plas.labels.masks import read_index_mask, sample_points
@@ -340,6 +345,116 @@ def run_trained_encoders(
             cache.save()
 
 
+AUTO = "plas auto"
+
+
+def run_auto(
+    tiles: Sequence[Tile],
+    folds: dict[str, int],
+    counts: Sequence[int],
+    draws: int,
+    cache: Cache,
+    num_classes: int,
+    log: Callable[[str], None],
+    max_images: int,
+) -> None:
+    """``unlabelled_rule: auto`` with each fold as a survey: it chooses on held-out points of its
+    own tiles' drawn points (never a dense mask), then propagates every tile with its choice.
+    Beside each fold's masks the cache keeps the choice's estimate (``AUTO estimate``, keyed
+    ``fold<k>|draw``: estimated accuracy and class recall, the held-out accuracy it came
+    from, seconds, the chosen rule's index in ``RULES`` and factor)."""
+    base = PropagationConfig()
+    config = base.model_copy(
+        update={
+            "engine": base.engine.model_copy(update={"unlabelled_rule": "auto"}),
+            "auto": base.auto.model_copy(update={"max_images": max_images}),
+        }
+    )
+    encoder = build_encoder(base.engine)
+    for count in counts:
+        for draw in range(draws):
+            for fold in sorted(set(folds.values())):
+                survey = [t for t in tiles if folds[t.photo] == fold]
+                if all(cache.has(AUTO, count, t.name, draw) for t in survey):
+                    continue
+                points = [draw_points(t, count, draw) for t in survey]
+                ids = [t.name for t in survey]
+                order = sample_order(ids, [len(p) for p in points], config.auto.seed)
+                sample = order[:max_images]
+                others = [i for i in range(len(survey)) if i not in sample]
+                classifier_points = point_features(
+                    [survey[i].image for i in others], [points[i] for i in others],
+                    base.engine, encoder,
+                )  # fmt: skip
+                choice = choose_settings(
+                    [survey[i].image for i in sample], [points[i] for i in sample],
+                    [ids[i] for i in sample], config, num_classes, encoder=encoder,
+                    classifier_points=classifier_points,
+                )  # fmt: skip
+                chosen = choice.chosen.apply(base)
+                classifier = None
+                if choice.chosen.rule == "survey":
+                    rows, labels = point_features(
+                        [t.image for t in survey], points, base.engine, encoder
+                    )
+                    classifier = fit_survey_classifier(rows, labels, num_classes)
+                for tile, tile_points in zip(survey, points, strict=True):
+                    mask = propagate(
+                        tile.image, tile_points, chosen, encoder=encoder,
+                        survey_classifier=classifier,
+                    ).mask  # fmt: skip
+                    cache.put(AUTO, count, tile.name, draw, tile.confusion(mask, num_classes))
+                estimate = choice.estimate
+                cache.put(
+                    f"{AUTO} estimate", count, f"fold{fold}", draw,
+                    np.array([
+                        estimate.accuracy, estimate.class_recall, estimate.accuracy_given,
+                        choice.seconds, list(RULES).index(choice.chosen.rule),
+                        choice.chosen.conflict_factor, estimate.accuracy_se,
+                    ]),
+                )  # fmt: skip
+                cache.save()
+                log(
+                    f"auto @ {count} draw {draw} fold {fold}: {choice.chosen.rule} "
+                    f"f={choice.chosen.conflict_factor:g}, choice {choice.seconds:.0f} s"
+                )
+
+
+def print_auto(cache: Cache, tiles: Sequence[Tile], folds: dict[str, int], counts, draws) -> None:
+    """Per count: auto's mIoU over all tiles, and per fold its estimated point accuracy (and
+    class recall) against the pixel accuracy (and mean class recall) its masks measure on the
+    dense masks (points are drawn uniformly over labelled pixels, so the two estimate one
+    number)."""
+    names = [t.name for t in tiles]
+    print("plas auto: each fold a survey choosing on its own points")
+    for count in counts:
+        done = complete_draws(cache, AUTO, count, names, draws)
+        if not done:
+            continue
+        miou = [pooled_miou(cache, AUTO, count, names, d) for d in range(done)]
+        estimates = cache.table(f"{AUTO} estimate", count)
+        errors, recall_errors, seconds, chosen, errors_se = [], [], [], [], []
+        for fold in sorted(set(folds.values())):
+            fold_tiles = [t.name for t in tiles if folds[t.photo] == fold]
+            for d in range(done):
+                measured = scores(sum(cache.table(AUTO, count)[f"{n}|{d}"] for n in fold_tiles))
+                values = estimates[f"fold{fold}|{d}"]
+                errors.append(100 * (values[0] - measured.pa))
+                recall_errors.append(100 * (values[1] - measured.mpa))
+                seconds.append(values[3])
+                errors_se.append(100 * values[6])
+                chosen.append(f"{list(RULES)[int(values[4])]} f={values[5]:g}")
+        print(
+            f"  {count} points, {done} draws: mIoU {np.mean(miou):.1f} ±{np.std(miou):.1f}; "
+            f"estimate - measured accuracy {np.mean(errors):+.1f} (mean |error| "
+            f"{np.mean(np.abs(errors)):.1f}, max {np.max(np.abs(errors)):.1f}, its standard "
+            f"error {np.mean(errors_se):.1f}), class recall "
+            f"{np.mean(recall_errors):+.1f} (mean |error| {np.mean(np.abs(recall_errors)):.1f}); "
+            f"choice {np.mean(seconds):.0f} s per fold-survey; chose "
+            + ", ".join(f"{c} x{chosen.count(c)}" for c in sorted(set(chosen)))
+        )
+
+
 def pooled_miou(cache: Cache, method: str, count: int, tiles: Sequence[str], draw: int) -> float:
     table = cache.table(method, count)
     return 100 * scores(sum(table[f"{tile}|{draw}"] for tile in tiles)).miou
@@ -430,6 +545,7 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
         if complete_draws(cache, plas_method(conflict_scale(c), "similarity"), c, names, draws_at[c]) == draws_at[c]
     }  # fmt: skip
     row("plas shipped (density auto)", values=shipped)
+    row("plas auto (own points)", AUTO)
     for labels in ("dense", "points"):
         row(f"plas + {labels} encoder (cv)", encoder_method(labels))
     print(
@@ -552,10 +668,15 @@ def moorea_table(images: Sequence[PointImage], num_classes: int, splits: int, me
     )
     print(f"{'method':<28}{'accuracy':>16}{'class recall':>16}")
     for method in methods:
-        accuracy, recall = [], []
+        accuracy, recall, notes = [], [], []
         for split in range(splits):
             halves = [split_points(item.points, split) for item in images]
-            classifier = None
+            classifier, chosen = None, None
+            if method == AUTO:
+                chosen, classifier, note = _moorea_auto(
+                    images, [given for given, _ in halves], num_classes, encoder
+                )
+                notes.append(note)
             if method == "plas survey":
                 features = [pixel_features(item.image, encoder, engine, "cpu") for item in images]
                 rows = np.concatenate(
@@ -565,7 +686,12 @@ def moorea_table(images: Sequence[PointImage], num_classes: int, splits: int, me
                 classifier = fit_survey_classifier(rows, labels, num_classes)
             matrix = np.zeros((num_classes, num_classes + 1), np.int64)
             for item, (given, held_out) in zip(images, halves, strict=True):
-                mask = _method_mask(method, registry, encoder, item.image, given, classifier)
+                if chosen is None:
+                    mask = _method_mask(method, registry, encoder, item.image, given, classifier)
+                else:
+                    mask = propagate(
+                        item.image, given, chosen, encoder=encoder, survey_classifier=classifier
+                    ).mask
                 truth = np.full(item.image.shape[:2], 255, np.uint8)
                 truth[held_out.rows, held_out.cols] = held_out.classes
                 matrix += confusion_matrix(mask, truth, num_classes)
@@ -577,6 +703,43 @@ def moorea_table(images: Sequence[PointImage], num_classes: int, splits: int, me
             f"{np.mean(recall):>10.1f} ±{np.std(recall):3.1f}",
             flush=True,
         )
+        for split, note in enumerate(notes):
+            print(
+                f"  split {split}: {note}; measured {accuracy[split]:.1f} / {recall[split]:.1f}",
+                flush=True,
+            )
+
+
+def _moorea_auto(images, given, num_classes, encoder):
+    """``unlabelled_rule: auto`` on the given halves (the survey's points; the held-out halves
+    are never seen): the chosen configuration, its classifier (the ``survey`` rule), and a line
+    with the choice, its estimate at the given density and its cost."""
+    base = PropagationConfig()
+    config = base.model_copy(
+        update={"engine": base.engine.model_copy(update={"unlabelled_rule": "auto"})}
+    )
+    names = [item.name for item in images]
+    order = sample_order(names, [len(p) for p in given], config.auto.seed)
+    sample, others = order[: config.auto.max_images], order[config.auto.max_images :]
+    choice = choose_settings(
+        [images[i].image for i in sample], [given[i] for i in sample], [names[i] for i in sample],
+        config, num_classes, encoder=encoder,
+        classifier_points=point_features(
+            [images[i].image for i in others], [given[i] for i in others], base.engine, encoder
+        ),
+    )  # fmt: skip
+    classifier = None
+    if choice.chosen.rule == "survey":
+        rows, labels = point_features([item.image for item in images], given, base.engine, encoder)
+        classifier = fit_survey_classifier(rows, labels, num_classes)
+    estimate = choice.estimate
+    note = (
+        f"chose {choice.chosen.rule} f={choice.chosen.conflict_factor:g} in {choice.seconds:.0f} s "
+        f"({len(sample)} images, {choice.held_out_points} held-out points); estimated "
+        f"{100 * estimate.accuracy:.1f} (±{100 * estimate.accuracy_se:.1f}) / "
+        f"{100 * estimate.class_recall:.1f} at {estimate.points_per_image:.0f} points"
+    )
+    return choice.chosen.apply(base), classifier, note
 
 
 def _method_mask(method, registry, encoder, image, points, classifier) -> np.ndarray:
@@ -614,12 +777,21 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--moorea", action="store_true", help="the Moorea held-out point table only"
     )
+    parser.add_argument("--splits", type=int, default=2, help="--moorea: random halvings")
     parser.add_argument(
         "--encoders", default="", help="point counts at which to train and score per-fold "
         "encoders (dense masks and points only), e.g. 100,300; none by default"
     )  # fmt: skip
     parser.add_argument("--encoder-iterations", type=int, help="default: EncoderTrainConfig's")
     parser.add_argument("--skip-plas", action="store_true", help="baselines only")
+    parser.add_argument(
+        "--auto", action="store_true",
+        help="only PLAS auto (each fold a survey) and PLAS fixed on the same draws; with "
+        "--moorea: nearest, plas-ensemble and plas auto",
+    )  # fmt: skip
+    parser.add_argument(
+        "--auto-images", type=int, default=8, help="auto: AutoConfig.max_images per fold-survey"
+    )
     parser.add_argument(
         "--dense-encoders",
         default="",
@@ -640,8 +812,10 @@ def main(argv: list[str] | None = None) -> int:
     baselines = [m for m in args.baselines.split(",") if m]
     if args.moorea:
         images, num_classes = load_moorea(args.data / "moorea-coralnet", args.max_side, args.limit)
-        methods = [*baselines, "plas fixed", "plas-ensemble", "plas survey"]
-        moorea_table(images, num_classes, splits=2, methods=methods)
+        methods = [*baselines, "plas fixed", "plas-ensemble", "plas survey", AUTO]
+        if args.auto:
+            methods = ["nearest", "plas-ensemble", AUTO]
+        moorea_table(images, num_classes, splits=args.splits, methods=methods)
         return 0
     counts = [int(c) for c in args.points.split(",")]
     factors = [float(f) for f in args.factors.split(",")]
@@ -661,6 +835,13 @@ def main(argv: list[str] | None = None) -> int:
         dense_counts = [int(c) for c in args.dense_encoders.split(",") if c]
         run_trained_encoders(tiles, folds, encoder_counts, args.draws, cache, num_classes, log,
                              args.encoder_iterations, dense_counts)  # fmt: skip
+        return 0
+    if args.auto:
+        for count in [] if args.table_only else counts:  # a stopped run has whole counts
+            run_auto(tiles, folds, [count], args.draws, cache, num_classes, log, args.auto_images)
+            run_plas(tiles, [count], args.draws, [1.0], cache, num_classes, log, args.tune_below)
+        print_table(cache, tiles, folds, counts, args.draws, [1.0], [])
+        print_auto(cache, tiles, folds, counts, args.draws)
         return 0
     if not args.table_only:
         run_baselines(tiles, counts, args.draws, baselines, cache, num_classes, log)

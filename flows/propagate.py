@@ -320,7 +320,8 @@ def _publish_choice(survey: str, choice: AutoChoice) -> None:
             f"chosen on {choice.held_out_points} held-out points of {len(choice.image_ids)} "
             f"images (measured from {estimate.given_per_image:.1f} points per image). Expected "
             f"at the survey's {estimate.points_per_image:.1f} points per image: point accuracy "
-            f"{100 * estimate.accuracy:.1f} %, mean class recall "
+            f"{100 * estimate.accuracy:.1f} % (standard error {100 * estimate.accuracy_se:.1f}), "
+            f"mean class recall "
             f"{100 * estimate.class_recall:.1f} % (extrapolated in log density from "
             f"{estimate.thinned_per_image:.1f} and {estimate.given_per_image:.1f} points)"
         ),

@@ -22,7 +22,7 @@ import pandas as pd
 from plas.cache_keys import cache_key
 from plas.catalog import Catalog
 from plas.config import PropagationConfig
-from plas.engine.auto import AutoChoice
+from plas.engine.auto import AutoChoice, choose_settings, sample_order
 from plas.engine.result import PropagationResult
 from plas.engine.survey import SurveyClassifier
 from plas.labels.labelset import LabelSet
@@ -116,6 +116,7 @@ def record_estimate(root: str, survey: str, choice: AutoChoice, settings_key: st
             "recall_thinned": estimate.recall_thinned,
             "estimated_accuracy": estimate.accuracy,
             "estimated_class_recall": estimate.class_recall,
+            "accuracy_se": estimate.accuracy_se,
         },
     )
 
@@ -209,8 +210,8 @@ def choose_jobs_settings(
     on a seeded sample of its readable images, the ``survey`` candidate's classifier also fitted
     on the points of up to ``config.auto.classifier_images`` other images. Reads the jobs' images
     and points only (never a dense mask); unreadable images are skipped, left to
-    :func:`propagate_jobs` to quarantine. Raises ValueError when no image has two points."""
-    from plas.engine.auto import choose_settings, sample_order
+    :func:`propagate_jobs` to quarantine. Raises ValueError when no readable image has two
+    points."""
     from plas.engine.survey import point_features
 
     auto = config.auto

@@ -169,6 +169,17 @@ def test_the_estimate_extrapolates_in_log_density_and_never_below_what_was_measu
     assert capped.accuracy == 1.0
 
 
+def test_the_standard_error_counts_images_not_points():
+    from plas.engine.auto import clustered_standard_error
+
+    right, wrong = np.array([1, 2]), np.array([0, 0])
+    truth = [np.array([1, 2]), np.array([1, 2])]
+    # p = 1/2; per image (c_i - p n_i) = +1, -1; sqrt(2/1 * 2) / 4 points
+    assert clustered_standard_error([right, wrong], truth) == pytest.approx(0.5)
+    assert clustered_standard_error([right, right], truth) == 0.0
+    assert clustered_standard_error([right], truth[:1]) == 0.0  # one image: no spread to measure
+
+
 def test_the_engine_refuses_auto_unresolved(suim_dir):
     from plas.labels.points import Points
 

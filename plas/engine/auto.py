@@ -18,7 +18,24 @@ winner is measured twice, from all given points and from half of them, and the a
 extrapolated linearly in log(points per image) from those two densities to the full one:
 accuracy grows about linearly in log density over 10-300 points (issue 16's table: 33, 42, 64,
 75 mIoU at 10, 25, 100, 300). The slope is taken as no less than 0 (more points do not make masks
-worse on average) and the result is capped at 1.
+worse on average) and the result is capped at 1. The estimate carries the standard error of
+the held-out accuracy, with images as clusters: with 10 points per image and 8 images only some
+20 points are held out, and the error bar says how far to trust the number.
+
+Cost: ``max_images`` x (len(conflict_factors) + 1) propagations per survey (24 at the defaults)
+plus the ``survey`` candidate's point features. Measured (``bench/stage_one_cv.py --auto
+--max-side 345``, EilatMixx, each of 3 photo folds a survey of about 16 tiles, one CPU thread on
+a shared 2-core machine): 72 s per survey at 10 points per image, 109 s at 25. On those folds
+auto scored 28.2 +- 1.8 mIoU at 10 points (3 draws) and 41.7 +- 0.4 at 25 (2 draws), against
+32.6 +- 1.4 and 44.3 +- 1.8 for ``similarity``: with 20-50 held-out points per survey the choice
+is mostly noise (it picked ``features``, the worst rule there, in 4 of 9 surveys at 10 points),
+and the estimate is optimistic (+9.2 and +5.4 points over the pixel accuracy measured on the
+dense masks: the winner's held-out score keeps the luck that made it win). Hence ``auto`` is not
+the default. On the Moorea export (``--moorea --auto --splits 1``, 21 photos at 690 px, half of
+each photo's points given) it chose ``survey`` (the rule issue 16 found best there) on 198
+held-out points in 321 s: 71.2 % held-out accuracy against 70.2 for the default and 69.1 for
+nearest point, estimated 70.1 +- 4.3; its mean class recall estimate (56.4 against 33.8
+measured) counts only the classes a few hundred held-out points hit, and is not to be trusted.
 """
 
 from __future__ import annotations
@@ -96,6 +113,7 @@ class Estimate:
     recall_thinned: float
     accuracy: float
     class_recall: float
+    accuracy_se: float  # standard error of accuracy_given, clustered by image
 
 
 @dataclass(frozen=True)
@@ -178,7 +196,7 @@ def choose_settings(
     """Choose the survey's setting from the sampled ``images`` and all their ``points``
     (:func:`sample_order` picks them); ``classifier_points`` (features [P, C_T], classes [P])
     are more of the survey's points, from other images, for the ``survey`` candidate's
-    classifier. Raises ValueError when no image has two points."""
+    classifier. Raises ValueError when there is no image, or one has fewer than two points."""
     started = time.perf_counter()
     auto = config.auto
     if not images or any(len(p) < MIN_POINTS for p in points):
@@ -225,6 +243,9 @@ def choose_settings(
         points_per_image=float(np.mean([len(p) for p in points])),
         given_per_image=float(np.mean([len(g) for g in given])),
         thinned_per_image=float(np.mean([len(f) for f in fewer])),
+        accuracy_se=clustered_standard_error(
+            predicted[winner.candidate], [held.classes for _, held in splits]
+        ),
     )
     return AutoChoice(
         chosen=winner.candidate,
@@ -243,6 +264,7 @@ def extrapolate(
     points_per_image: float,
     given_per_image: float,
     thinned_per_image: float,
+    accuracy_se: float = 0.0,
 ) -> Estimate:
     """Scores at ``points_per_image`` from those at two lower densities, linear in log(points):
     the slope per log step is at least 0 and the result at most 1 (see the module docstring)."""
@@ -266,7 +288,21 @@ def extrapolate(
         recall_thinned=thinned.class_recall,
         accuracy=at_full(given.accuracy, thinned.accuracy),
         class_recall=at_full(given.class_recall, thinned.class_recall),
+        accuracy_se=accuracy_se,
     )
+
+
+def clustered_standard_error(predicted: Sequence[np.ndarray], truth: Sequence[np.ndarray]) -> float:
+    """Standard error of the pooled accuracy of per-image ``predicted`` against ``truth``, with
+    images as clusters (points of one image are not independent): sqrt(m / (m - 1) *
+    sum_i (c_i - p n_i)^2) / N for m images, c_i correct of n_i points, p = sum c / N."""
+    correct = np.array([np.sum(p == t) for p, t in zip(predicted, truth, strict=True)], float)
+    counts = np.array([t.size for t in truth], float)
+    images, total = counts.size, counts.sum()
+    if images < 2 or total == 0:
+        return 0.0
+    share = correct.sum() / total
+    return float(np.sqrt(images / (images - 1) * np.sum((correct - share * counts) ** 2)) / total)
 
 
 def _candidate_classifier(
