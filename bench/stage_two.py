@@ -19,7 +19,8 @@ a Stage Two change trains only. Every row
 is trained with each of ``--seeds`` (a training seed: init of the decoder, crops, order) in a
 child process of its own, which reports its peak resident memory; the table gives the mean over
 seeds and, in brackets, the lowest and highest. The last epoch's model is scored, so nothing is
-selected on the reported photos.
+selected on the reported photos. It is also scored on the dense masks of the photos it trained
+on: whether it fits them tells under-fitting from a gap between photos.
 
 With ``--folds K`` every row is cross-validated by source photo instead: the photos are dealt
 into K groups, each validated once by a model trained on the others (with 4 folds and the
@@ -270,7 +271,8 @@ def run_child(args: argparse.Namespace, name: str, seed: int, fold: int) -> dict
     """One training and its score, in this (child) process; writes and returns result.json."""
     row = ROWS[name]
     pairs, class_names = splits(args)
-    train, validation = pairs[fold]
+    dense_train, validation = pairs[fold]
+    train = dense_train
     if row.labels != "dense":
         folder = mask_dir(args, row.labels)
         train = [Sample(s.name, s.image, str(folder / s.name), s.group) for s in train]
@@ -282,6 +284,9 @@ def run_child(args: argparse.Namespace, name: str, seed: int, fold: int) -> dict
     evaluation = evaluate_segmenter(
         result.last_checkpoint, validation, out_dir=run_dir / "evaluation", device=args.device
     )
+    # The same model on the dense masks of the photos it trained on: both scores low is
+    # under-fitting (or a bug), training high and validation low is the photo-to-photo gap.
+    fit = evaluate_segmenter(result.last_checkpoint, dense_train, device=args.device)
     summary = {
         "row": name,
         "seed": seed,
@@ -289,6 +294,8 @@ def run_child(args: argparse.Namespace, name: str, seed: int, fold: int) -> dict
         "validation_photos": sorted({s.group for s in validation}),
         "validation_tiles": len(validation),
         **evaluation.scores.as_percent(),
+        "per_class_iou": evaluation.summary()["per_class_iou"],
+        "train": fit.scores.as_percent(),
         "seconds_per_epoch": float(np.mean([r.seconds for r in result.history])),
         "curve": [100 * r.miou for r in result.history],
         "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -380,8 +387,11 @@ def print_table(args: argparse.Namespace, results: dict[str, list[dict]], tiles:
         )
         + (f"; settings {json.dumps(args.train_settings)}" if args.train_settings else "")
     )
-    print("| row | labels, encoder init | PA | mPA | mIoU | mIoU / (a) | s/epoch | peak MiB |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print(
+        "| row | labels, encoder init | PA | mPA | mIoU | mIoU / (a) | training photos' mIoU "
+        "| s/epoch | peak MiB |"
+    )
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     dense = np.mean([r["mIoU"] for r in results["a"]]) if "a" in results else None
     for name, runs in results.items():
         miou = [r["mIoU"] for r in runs]
@@ -389,6 +399,7 @@ def print_table(args: argparse.Namespace, results: dict[str, list[dict]], tiles:
         print(
             f"| {name} | {ROWS[name].describe()} | {spread([r['PA'] for r in runs])} "
             f"| {spread([r['mPA'] for r in runs])} | {spread(miou)} | {ratio} "
+            f"| {spread([r['train']['mIoU'] for r in runs])} "
             f"| {np.mean([r['seconds_per_epoch'] for r in runs]):.1f} "
             f"| {max(r['peak_mib'] for r in runs):.0f} |"
         )
@@ -403,8 +414,10 @@ def print_folds(args: argparse.Namespace, name: str, runs: list[dict]) -> None:
     """One row's cross-validation: each fold's scores (mean over seeds), then the mean over
     folds with its standard deviation and range."""
     print(f"\nrow {name} ({ROWS[name].describe()}), {args.folds}-fold cross-validation by photo")
-    print("| fold | validation photos | tiles | PA | mPA | mIoU | s/epoch |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
+    print(
+        "| fold | validation photos | tiles | PA | mPA | mIoU | training photos' mIoU | s/epoch |"
+    )
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     by_fold: dict[int, list[dict]] = {}
     for run in runs:
         by_fold.setdefault(run["fold"], []).append(run)
@@ -412,16 +425,19 @@ def print_folds(args: argparse.Namespace, name: str, runs: list[dict]) -> None:
         key: [np.mean([r[key] for r in fold_runs]) for fold_runs in by_fold.values()]
         for key in ("PA", "mPA", "mIoU", "seconds_per_epoch")
     }
+    means["train"] = [
+        np.mean([r["train"]["mIoU"] for r in fold_runs]) for fold_runs in by_fold.values()
+    ]
     for index, (fold, fold_runs) in enumerate(by_fold.items()):
         print(
             f"| {fold} | {', '.join(fold_runs[0]['validation_photos'])} "
             f"| {fold_runs[0]['validation_tiles']} "
-            + " ".join(f"| {means[key][index]:.2f}" for key in ("PA", "mPA", "mIoU"))
+            + " ".join(f"| {means[key][index]:.2f}" for key in ("PA", "mPA", "mIoU", "train"))
             + f" | {means['seconds_per_epoch'][index]:.1f} |"
         )
     print(
         "| mean ± sd (range) | | "
-        + " ".join(f"| {mean_sd(means[key])}" for key in ("PA", "mPA", "mIoU"))
+        + " ".join(f"| {mean_sd(means[key])}" for key in ("PA", "mPA", "mIoU", "train"))
         + f" | {np.mean(means['seconds_per_epoch']):.1f} |"
     )
 
