@@ -15,8 +15,9 @@ first. Measured on EilatMixx (bench/stage_two.py, dense masks, 8 epochs of 17 st
 cores, one seed), these settings, the paper's plain Adam (1e-3 everywhere, constant, batch norm
 trained) and a frozen encoder all reach 6-7 validation mIoU. Not for want of steps alone: such a
 model scores 16 mIoU on its own training photos, but a linear classifier on the frozen encoder's
-features, fitted to convergence, scores about 60 there and still only 7-9 on held-out photos
-(bench/stage_two_probe.py): these features tell little about a photo they were not fitted on.
+features (300 Adam steps, no decoder) scores about 60 there and still only 7-9 on held-out
+photos (bench/stage_two_probe.py): these features tell little about a photo they were not
+fitted on.
 
 Two levers against the photo-to-photo shift, both off by default: a per-channel colour jitter
 of the training crops (``channel_gain_jitter``, ``channel_offset_jitter``) and class weights in
