@@ -32,15 +32,16 @@ from plas.config import PropagationConfig
 from plas.engine.auto import AutoChoice
 from plas.engine.survey import SurveyClassifier
 from plas.stage_one import (
+    AUTO_SETTINGS_KEY,
+    CLASSIFIER_KEY,
     ImageJob,
     ImageOutcome,
-    auto_settings_key,
     fit_jobs_classifier,
     mask_attributes,
     quarantine_outcomes,
     record_estimate,
-    survey_evidence_key,
     survey_jobs,
+    survey_points_key,
     unstored_jobs,
 )
 from plas.store import parquet
@@ -97,7 +98,7 @@ def propagate_shard_task(
 
 
 def _classifier_cache_key(context: Any, parameters: dict[str, Any]) -> str:
-    return survey_evidence_key(parameters["jobs"])
+    return survey_points_key(CLASSIFIER_KEY, parameters["jobs"])
 
 
 @task(
@@ -117,7 +118,7 @@ def fit_survey_classifier_task(
 
 
 def _settings_cache_key(context: Any, parameters: dict[str, Any]) -> str:
-    return auto_settings_key(parameters["jobs"])
+    return survey_points_key(AUTO_SETTINGS_KEY, parameters["jobs"])
 
 
 @task(
@@ -201,7 +202,7 @@ def propagate(catalog: Catalog, params: PropagateParams) -> PropagationSummary:
             )
             choice = choose(jobs, config, len(labelset), catalog.compute.device)
             config = choice.chosen.apply(config)
-            record_estimate(root, params.survey, choice, auto_settings_key(jobs))
+            record_estimate(root, params.survey, choice, survey_points_key(AUTO_SETTINGS_KEY, jobs))
             _publish_choice(params.survey, choice)
         classifier = None
         if config.engine.unlabelled_rule == "survey":

@@ -150,7 +150,7 @@ def survey_jobs(catalog: Catalog, survey: str) -> list[ImageJob]:
     if config.engine.unlabelled_rule in ("survey", "auto"):
         # Every mask then depends on every image's points (through the survey classifier, or
         # through the setting the survey's points chose).
-        evidence = survey_evidence_key(jobs)
+        evidence = survey_points_key(CLASSIFIER_KEY, jobs)
         jobs = [replace(job, key=cache_key("mask", job.key, evidence)) for job in jobs]
     return jobs
 
@@ -166,9 +166,14 @@ def stored_mask_confusion(
     return pooled_confusion(MaskStore(root).scored_pairs(survey, image_ids), num_classes)
 
 
-def survey_evidence_key(jobs: Sequence[ImageJob]) -> str:
-    """What the survey classifier is fitted from: every image and its points (the job keys)."""
-    return cache_key("survey-classifier", sorted(job.key for job in jobs))
+CLASSIFIER_KEY, AUTO_SETTINGS_KEY = "survey-classifier", "auto-settings"
+
+
+def survey_points_key(purpose: str, jobs: Sequence[ImageJob]) -> str:
+    """The key of a step computed once per survey from every image and its points (the job
+    keys, which hold the configuration): the survey classifier (``CLASSIFIER_KEY``) or the
+    ``auto`` choice (``AUTO_SETTINGS_KEY``), so a grown or relabelled survey computes it again."""
+    return cache_key(purpose, sorted(job.key for job in jobs))
 
 
 def fit_jobs_classifier(
@@ -198,12 +203,6 @@ def fit_jobs_classifier(
     if not features:
         raise ValueError("no readable image with points to fit the survey classifier on")
     return fit_survey_classifier(np.concatenate(features), np.concatenate(classes), num_classes)
-
-
-def auto_settings_key(jobs: Sequence[ImageJob]) -> str:
-    """What ``unlabelled_rule: auto`` chooses from: every image and its points (the job keys,
-    which hold the configuration), so a grown or relabelled survey chooses again."""
-    return cache_key("auto-settings", sorted(job.key for job in jobs))
 
 
 def choose_jobs_settings(

@@ -20,7 +20,7 @@ from plas.engine.features import build_encoder
 from plas.engine.pipeline import propagate
 from plas.images import read_image
 from plas.metrics import confusion_matrix, scores
-from plas.stage_one import auto_settings_key, choose_jobs_settings, survey_jobs
+from plas.stage_one import AUTO_SETTINGS_KEY, choose_jobs_settings, survey_jobs, survey_points_key
 from support.suim import SURVEY, add_images, ingest, suim_names, write_catalog
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -125,15 +125,17 @@ def test_scores_are_the_engine_own_masks_and_the_choice_is_deterministic(survey)
 def test_a_grown_survey_chooses_again_from_a_sample_that_mostly_stays(survey, suim_dir):
     catalog = load_catalog(survey)
     jobs = survey_jobs(catalog, SURVEY)
-    key = auto_settings_key(jobs)
-    assert auto_settings_key(survey_jobs(catalog, SURVEY)) == key  # same survey, same key
+    key = survey_points_key(AUTO_SETTINGS_KEY, jobs)
+    assert (
+        survey_points_key(AUTO_SETTINGS_KEY, survey_jobs(catalog, SURVEY)) == key
+    )  # same survey, same key
 
     add_images(survey.parent, suim_dir, suim_names(suim_dir)[4:5])
     ingest(survey)
     grown = survey_jobs(catalog, SURVEY)
-    assert len(grown) == 5 and auto_settings_key(grown) != key
+    assert len(grown) == 5 and survey_points_key(AUTO_SETTINGS_KEY, grown) != key
     relabelled = [replace(jobs[0], key="another-point-set"), *jobs[1:]]
-    assert auto_settings_key(relabelled) != key
+    assert survey_points_key(AUTO_SETTINGS_KEY, relabelled) != key
     order = [jobs[i].image_id for i in sample_order([j.image_id for j in jobs], [24] * 4, 0)]
     grown_ids = [j.image_id for j in grown]
     grown_order = [grown_ids[i] for i in sample_order(grown_ids, [24] * 5, 0)]

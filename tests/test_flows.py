@@ -429,7 +429,7 @@ def test_auto_chooses_once_per_survey_records_it_and_a_grown_survey_chooses_agai
     """``unlabelled_rule: auto``: one cached choice per survey before propagation, in the mask
     attributes, the run summary and the catalogue's estimates table; a grown survey chooses
     again (and, as with the 'survey' rule, recomputes every mask)."""
-    from plas.stage_one import auto_settings_key, survey_jobs
+    from plas.stage_one import AUTO_SETTINGS_KEY, survey_jobs, survey_points_key
 
     catalog = write_catalog(tmp_path, suim_dir, n_images=3, points=24)
     text = catalog.read_text().replace(
@@ -451,7 +451,7 @@ def test_auto_chooses_once_per_survey_records_it_and_a_grown_survey_chooses_agai
     assert attrs["auto"] == first.auto
     assert attrs["parameters"]["engine"]["unlabelled_rule"] == chosen  # the resolved setting
     (estimate,) = parquet.read_estimates(root, SURVEY).itertuples(index=False)
-    key = auto_settings_key(survey_jobs(load_catalog(catalog), SURVEY))
+    key = survey_points_key(AUTO_SETTINGS_KEY, survey_jobs(load_catalog(catalog), SURVEY))
     assert (estimate.rule, estimate.settings_key) == (chosen, key)
     assert estimate.estimated_accuracy == first.auto["estimate"]["accuracy"]
     written = stored(catalog)
@@ -467,6 +467,8 @@ def test_auto_chooses_once_per_survey_records_it_and_a_grown_survey_chooses_agai
     assert grown.images == 4 and grown.computed == 4
     assert choose_task_states()[before:] == ["Completed", "Cached", "Completed"]
     (estimate,) = parquet.read_estimates(root, SURVEY).itertuples(index=False)
-    assert estimate.settings_key == auto_settings_key(survey_jobs(load_catalog(catalog), SURVEY))
+    assert estimate.settings_key == survey_points_key(
+        AUTO_SETTINGS_KEY, survey_jobs(load_catalog(catalog), SURVEY)
+    )
     assert estimate.settings_key != key
     assert_one_intact_mask_per_image(catalog)
