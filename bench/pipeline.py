@@ -91,21 +91,14 @@ def engine_alone(catalog_path: Path, batch_size: int) -> float:
 
 def through_flow(catalog_path: Path, warm_catalog: Path, workers: int) -> tuple[float, float]:
     """(wall seconds per image, engine seconds per image measured on the workers)."""
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     from plas_flows import runtime
     from plas_flows.params import PropagateParams
     from plas_flows.propagate import propagate_survey
 
-    threads = runtime.torch_threads_per_worker(workers)
     with (
-        LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            env={"OMP_NUM_THREADS": str(threads)},
-        ) as cluster,
+        runtime.local_cluster(workers) as cluster,
         Client(cluster),  # keeps the cluster served while the flow runs
     ):
         os.environ[runtime.SCHEDULER_ENV] = cluster.scheduler_address

@@ -4,8 +4,11 @@ For each size, a fresh storage root and the same warm Dask cluster (N single-thr
 as a long-running deployment keeps one): the run's wall time; the engine's seconds per image
 measured on the workers, and in a separate process on the same images at one thread; the
 orchestration overhead, (wall x workers - engine seconds on the workers) / engine seconds,
-which counts ingest, reading and writing, Dask and Prefect; the flow process's peak RSS (reset
-before each run); an unchanged rerun; and, at the largest size, the survey grown by 10 %.
+which counts ingest, reading and writing, Dask and Prefect; the CPU that the flow process (with
+the local Dask scheduler) and Prefect's server take from the workers' cores; the workers' CPU
+seconds per image and their memory after the run; the flow process's peak RSS (reset before each
+run); an unchanged rerun; and, at the largest size, the survey grown by 10 %. The engine alone is
+measured before and after the runs, because a VM's speed can drift within the hour.
 After every run the store must hold one complete mask per image and the points table every
 point row of the export. Prints one table.
 
@@ -95,6 +98,41 @@ def write_catalog(survey: Path, root: Path, workers: int) -> Path:
     return path
 
 
+def cpu_seconds() -> dict[str, float]:
+    """CPU seconds so far of this process (the flow, with the local Dask scheduler and nannies),
+    of Prefect's temporary server and of the Dask workers (all children of this process)."""
+    import psutil
+
+    def used(process: psutil.Process) -> float:
+        times = process.cpu_times()
+        return times.user + times.system
+
+    totals = {"flow": used(psutil.Process()), "server": 0.0, "workers": 0.0}
+    for child in psutil.Process().children(recursive=True):
+        try:
+            command = " ".join(child.cmdline())
+            role = (
+                "server" if "uvicorn" in command else "workers" if "spawn_main" in command else ""
+            )
+            if role:
+                totals[role] += used(child)
+        except psutil.NoSuchProcess:
+            continue
+    return totals
+
+
+def worker_rss_mb() -> float:
+    """The largest resident memory of the Dask workers now (growth across runs means a leak)."""
+    import psutil
+
+    sizes = [
+        child.memory_info().rss / 2**20
+        for child in psutil.Process().children(recursive=True)
+        if "spawn_main" in " ".join(child.cmdline())
+    ]
+    return max(sizes, default=float("nan"))
+
+
 def reset_peak_rss() -> None:
     """Linux: start this process's peak RSS (VmHWM) again from its current RSS."""
     Path("/proc/self/clear_refs").write_text("5")
@@ -107,15 +145,20 @@ def peak_rss_mb() -> float:
     return float("nan")
 
 
-def run_pipeline(catalog: Path) -> tuple[float, Any, float]:
-    """(wall seconds, the propagation summary, peak RSS MB) of one `plas run --no-train`."""
+def run_pipeline(catalog: Path) -> tuple[float, Any, float, dict[str, float]]:
+    """(wall seconds, the propagation summary, peak RSS MB, CPU seconds by process role) of one
+    `plas run --no-train`."""
     from plas_flows.params import ReprocessParams
     from plas_flows.reprocess import reprocess_archive
 
     reset_peak_rss()
+    before = cpu_seconds()
     started = time.perf_counter()
     result = reprocess_archive(ReprocessParams(catalog=str(catalog), train=False))
-    return time.perf_counter() - started, result.propagation[SURVEY], peak_rss_mb()
+    wall = time.perf_counter() - started
+    after = cpu_seconds()
+    used = {role: after[role] - before[role] for role in before}
+    return wall, result.propagation[SURVEY], peak_rss_mb(), used
 
 
 def check_complete(catalog: Path, images: int) -> None:
@@ -197,60 +240,69 @@ def main() -> None:
     started = time.perf_counter()
     archive = make_archive(work / "archive", grown, min(args.distinct, grown))
     print(f"archive of {grown} images made in {time.perf_counter() - started:.0f} s", flush=True)
+    alone_before = engine_alone(archive, args.engine_images)
 
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     from plas_flows import runtime
 
     rows = []
     with (
-        LocalCluster(
-            n_workers=args.workers, threads_per_worker=1, processes=True,
-            dashboard_address=None, env={"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
-        ) as cluster,
+        runtime.local_cluster(args.workers) as cluster,
         Client(cluster),
     ):  # fmt: skip
         os.environ[runtime.SCHEDULER_ENV] = cluster.scheduler_address
         warm = write_catalog(subset(archive, work / "warm", 2), work / "warm-root", args.workers)
         run_pipeline(warm)  # workers import torch and build the encoder once, as in service
+        warm_rss = worker_rss_mb()
         for size in sizes:
             survey = subset(archive, work / f"survey-{size}", size)
             catalog = write_catalog(survey, work / f"root-{size}", args.workers)
-            wall, summary, rss = run_pipeline(catalog)
+            wall, summary, rss, cpu = run_pipeline(catalog)
+            workers_rss = worker_rss_mb()
             check_complete(catalog, size)
-            rerun, again, _ = run_pipeline(catalog)
+            rerun, again, _, _ = run_pipeline(catalog)
             assert again.computed == 0, again
             grown_wall = grown_computed = None
             if size == sizes[-1]:
                 survey = subset(archive, survey, grown)  # the same folder, 10 % more images
-                grown_wall, bigger, _ = run_pipeline(catalog)
+                grown_wall, bigger, _, _ = run_pipeline(catalog)
                 grown_computed = bigger.computed
                 check_complete(catalog, grown)
             engine_workers = summary.engine_seconds_per_image
             engine_seconds = engine_workers * summary.computed
             overhead = (wall * args.workers - engine_seconds) / engine_seconds
+            orchestration = 100 * (cpu["flow"] + cpu["server"]) / wall
             rows.append((size, wall, engine_workers, overhead, rss, rerun, grown_wall,
-                         grown_computed))  # fmt: skip
+                         grown_computed, orchestration, cpu["workers"] / size, workers_rss))  # fmt: skip
             print(f"{size} images done: {wall:.1f} s", flush=True)
         del os.environ[runtime.SCHEDULER_ENV]
-    alone = engine_alone(archive, args.engine_images)
+    alone_after = engine_alone(archive, args.engine_images)
     side_by_side = engine_alone(archive, args.engine_images, copies=args.workers)
+    alone = (alone_before + alone_after) / 2  # the machine's speed may drift during the runs
     print(f"\nplas run --no-train, demo images 320x240, ensemble, {args.workers} workers x 1 thread, "
-          f"{os.cpu_count()} CPUs; engine alone at one thread: {alone:.3f} s/image; "
+          f"{os.cpu_count()} CPUs; engine alone at one thread: {alone_before:.3f} s/image before "
+          f"the runs, {alone_after:.3f} after (the targets use their mean, {alone:.3f}); "
           f"{args.workers} such engines at once: {side_by_side:.3f} s/image each "
-          f"({side_by_side / alone:.2f}x)")  # fmt: skip
+          f"({side_by_side / alone_after:.2f}x); Dask workers' RSS after the warm-up run: "
+          f"{warm_rss:.0f} MB")  # fmt: skip
     print(
         "| images | wall s | wall s/image | target (engine alone / workers) | engine s/image "
         "in workers | vs alone | overhead % | flow peak RSS MB | rerun wall s | "
-        "grown +10 % wall s (computed) |"
+        "grown +10 % wall s (computed) | flow + server CPU, % of a core | worker CPU s/image | "
+        "worker RSS MB |"
     )
-    print("| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
-    for size, wall, on_workers, overhead, rss, rerun, grown_wall, computed in rows:
+    print(
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: | ---: | ---: |"
+    )
+    for (size, wall, on_workers, overhead, rss, rerun, grown_wall, computed, orchestration,
+         worker_cpu, workers_rss) in rows:  # fmt: skip
         grown_text = "" if grown_wall is None else f"{grown_wall:.1f} ({computed})"
         print(
             f"| {size} | {wall:.1f} | {wall / size:.3f} | {alone / args.workers:.3f} | "
             f"{on_workers:.3f} | {on_workers / alone:.2f}x | {100 * overhead:.1f} | {rss:.0f} | "
-            f"{rerun:.1f} | {grown_text} |"
+            f"{rerun:.1f} | {grown_text} | {orchestration:.1f} | {worker_cpu:.3f} | "
+            f"{workers_rss:.0f} |"
         )
 
 

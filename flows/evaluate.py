@@ -128,7 +128,7 @@ def _score_key(context: Any, parameters: dict[str, Any]) -> str:
 def score_propagation_task(catalog: Catalog, survey: str) -> ScoreSummary | None:
     """Stage One accuracy: propagated masks against the survey's dense ground truth, pooled;
     None when the survey has no dense masks. The masks are read on the workers, a share each."""
-    from plas.segment.evaluate import evaluation_from_confusion
+    from plas.metrics import evaluation_from_confusion
     from plas.stage_one import stored_mask_confusion
     from plas.store.parquet import read_images, read_labelset
 

@@ -185,7 +185,6 @@ def propagate(catalog: Catalog, params: PropagateParams) -> PropagationSummary:
     is not read again); the calling flow's task runner needs SHARDS_IN_FLIGHT threads."""
     logger = get_run_logger()
     started = time.perf_counter()
-    jobs = survey_jobs(catalog, params.survey)
     batch_size = params.batch_size or catalog.compute.batch_size
     root = catalog.storage.root
     labelset = parquet.read_labelset(root, params.survey)
@@ -195,6 +194,9 @@ def propagate(catalog: Catalog, params: PropagateParams) -> PropagationSummary:
     with runtime.dask_client(
         catalog.compute.scheduler_address, catalog.compute.n_workers
     ) as client:
+        # On a worker: reading the points table (every point of the survey, with its codes and
+        # annotators) kept the flow 26 MB larger at 1,000 images; the jobs themselves are small.
+        (jobs,) = runtime.run_on_cluster(survey_jobs, [(catalog, params.survey)])
         choice = None
         if config.engine.unlabelled_rule == "auto":
             choose = choose_survey_settings_task.with_options(

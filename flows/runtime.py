@@ -109,16 +109,7 @@ def dask_client(
         )
         client = Client(cluster)
     else:
-        from distributed import LocalCluster
-
-        threads = torch_threads_per_worker(plan.n_workers)
-        cluster = LocalCluster(
-            n_workers=plan.n_workers,
-            threads_per_worker=plan.threads_per_worker,
-            processes=True,
-            dashboard_address=None,
-            env={"OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)},
-        )
+        cluster = local_cluster(plan.n_workers, plan.threads_per_worker)
         client = Client(cluster)
     _active_clients.append((client, plan))
     try:
@@ -128,6 +119,38 @@ def dask_client(
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+# Dask's housekeeping on a local cluster, slowed from its defaults: the scheduler and the nannies
+# live in the flow process, and at the defaults (a 20 ms event-loop tick per server, a system
+# monitor with disk counters every 500 ms, a memory check every 100 ms) an idle two-worker cluster
+# took 8 % of a core there, from the cores the workers compute on; 1.3 % with these settings.
+LOCAL_CLUSTER_SETTINGS = {
+    "distributed.admin.tick.interval": "500ms",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.admin.system-monitor.disk": False,
+    "distributed.worker.memory.monitor-interval": "1s",
+}
+
+
+def local_cluster(n_workers: int, threads_per_worker: int = 1) -> Any:
+    """A ``LocalCluster`` of worker processes on this machine, each worker's torch and BLAS
+    threads sized so that the workers do not oversubscribe the CPUs."""
+    import dask
+    from distributed import LocalCluster
+
+    threads = str(torch_threads_per_worker(n_workers))
+    # Set for this process, not for a ``with`` block: a nanny hands its worker a shallow copy of
+    # this process's configuration, so a worker it restarts after a crash would get the
+    # defaults back once a block had ended. Only Dask servers started here read these keys.
+    dask.config.set(LOCAL_CLUSTER_SETTINGS)
+    return LocalCluster(
+        n_workers=n_workers,
+        threads_per_worker=threads_per_worker,
+        processes=True,
+        dashboard_address=None,
+        env={"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads},
+    )
 
 
 def active_client() -> Client | None:

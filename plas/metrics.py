@@ -7,8 +7,9 @@ classes, which inflates mIoU.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
-from dataclasses import dataclass
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -87,4 +88,49 @@ def scores(cm: np.ndarray) -> Scores:
         miou=float(iou.mean()),
         per_class_iou={int(c): float(v) for c, v in zip(present, iou, strict=True)},
         classes=tuple(int(c) for c in present),
+    )
+
+
+GroundTruth = Literal["dense masks", "held-out points"]
+
+
+@dataclass(frozen=True)
+class EvaluationResult:
+    """Pooled scores over ``images`` images and ``labelled_pixels`` ground-truth pixels/points."""
+
+    ground_truth: GroundTruth
+    images: int
+    labelled_pixels: int
+    scores: Scores
+    confusion: np.ndarray = field(repr=False)  # int64 [C, C], rows = truth, cols = prediction
+    class_names: tuple[str, ...]
+    files: dict[str, str] = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        """JSON-ready scores (fractions), keyed by class name for the per-class IoU."""
+        return {
+            "ground_truth": self.ground_truth,
+            "images": self.images,
+            "labelled_pixels": self.labelled_pixels,
+            "pa": self.scores.pa,
+            "mpa": self.scores.mpa,
+            "miou": self.scores.miou,
+            "per_class_iou": {
+                self.class_names[c]: iou for c, iou in self.scores.per_class_iou.items()
+            },
+        }
+
+
+def evaluation_from_confusion(
+    matrix: np.ndarray, images: int, class_names: Sequence[str], ground_truth: GroundTruth
+) -> EvaluationResult:
+    """The typed result of a pooled confusion matrix (with its last, no-class column)."""
+    num_classes = len(class_names)
+    return EvaluationResult(
+        ground_truth=ground_truth,
+        images=images,
+        labelled_pixels=int(matrix.sum()),
+        scores=scores(matrix),
+        confusion=np.asarray(matrix[:, :num_classes], dtype=np.int64),
+        class_names=tuple(class_names),
     )

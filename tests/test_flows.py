@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from distributed import Client, LocalCluster
+from distributed import Client
 
 from plas.catalog import load_catalog
 from plas.store import parquet
@@ -36,13 +36,7 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def cluster():
     with (
-        LocalCluster(
-            n_workers=2,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            env={"OMP_NUM_THREADS": "1"},
-        ) as local,
+        runtime.local_cluster(2) as local,
         Client(local) as client,
     ):
         yield local, client
@@ -259,6 +253,35 @@ def test_cluster_plan_follows_environment(monkeypatch):
     assert runtime.plan_cluster("tcp://catalog:8786", 3).address == "tcp://catalog:8786"
     local = runtime.plan_cluster(None, 3)
     assert local.kind in {"local", "local-cuda"} and local.n_workers == 3
+
+
+def test_local_cluster_workers_and_nannies_run_the_slowed_housekeeping(cluster, scheduler):
+    """The settings reach the worker processes, a worker its nanny restarts after a crash too,
+    and the cluster's servers in this process; each worker gets its share of the CPUs."""
+    import dask
+
+    local, client = cluster
+    keys = list(runtime.LOCAL_CLUSTER_SETTINGS)
+    expected = {key: runtime.LOCAL_CLUSTER_SETTINGS[key] for key in keys}
+    threads = str(runtime.torch_threads_per_worker(2))
+
+    def assert_every_worker_has_them() -> None:
+        on_workers = client.run(lambda: {key: dask.config.get(key) for key in keys})
+        assert len(on_workers) == 2 and all(seen == expected for seen in on_workers.values())
+        assert set(client.run(lambda: os.environ["OMP_NUM_THREADS"]).values()) == {threads}
+
+    assert_every_worker_has_them()
+    victim = next(iter(client.scheduler_info()["workers"]))
+    os.kill(client.run(os.getpid, workers=[victim])[victim], signal.SIGKILL)
+    deadline = time.monotonic() + 120
+    while (
+        victim in client.scheduler_info()["workers"] or len(client.scheduler_info()["workers"]) < 2
+    ):
+        assert time.monotonic() < deadline, "the nanny did not restart the killed worker"
+        time.sleep(0.2)
+    assert_every_worker_has_them()
+    tick = dask.utils.parse_timedelta(expected["distributed.admin.tick.interval"])
+    assert local.scheduler.periodic_callbacks["tick"].callback_time == 1000 * tick
 
 
 def test_result_storage_local_default_and_url(tmp_path, monkeypatch, prefect_api):

@@ -12,7 +12,7 @@ import segmentation_models_pytorch as smp
 import torch
 
 from plas.config import TrainConfig
-from plas.metrics import confusion_matrix
+from plas.metrics import confusion_matrix, evaluation_from_confusion
 from plas.segment.augment import ChannelJitter, augment, random_crop
 from plas.segment.data import (
     CropDataset,
@@ -26,7 +26,7 @@ from plas.segment.data import (
     split_by_group,
 )
 from plas.segment.encoders import IMAGENET, MINUS_ONE_TO_ONE
-from plas.segment.evaluate import evaluation_from_confusion, write_evaluation
+from plas.segment.evaluate import write_evaluation
 from plas.segment.loss import class_weights, pixel_counts
 from plas.segment.model import build_model, normalisation
 from plas.segment.predict import InferenceSettings, predict_image, predict_logits, tile_origins

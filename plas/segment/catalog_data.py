@@ -18,8 +18,8 @@ import pandas as pd
 
 from plas.cache_keys import stable_hash
 from plas.catalog import Catalog, Survey, assign_splits, split_keys
+from plas.metrics import GroundTruth
 from plas.segment.data import PointMask, Sample
-from plas.segment.evaluate import GroundTruth
 from plas.segment.train import SegmentationData
 from plas.store.outputs import file_sha256
 
