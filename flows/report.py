@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import base64
 import io
+from itertools import islice
 
 import numpy as np
 from prefect.artifacts import create_markdown_artifact
@@ -86,18 +87,17 @@ def _overlay_lines(catalog: Catalog, survey: str) -> list[str]:
     root = catalog.storage.root
     store = MaskStore(catalog.storage.root)
     images = parquet.read_images(root, survey).sort_values("name")
+    stored = (i for i in images.itertuples(index=False) if store.has(survey, i.image_id))
+    shown = list(islice(stored, OVERLAYS_PER_SURVEY))
+    # Only the shown images' points: the whole table's grew the flow with the survey.
     points = parquet.read_table(
-        root, "points", survey, ["image_id", "row", "column", "class_index"]
-    )
+        root, "points", survey, ["image_id", "row", "column", "class_index"],
+        image_ids=[image.image_id for image in shown],
+    )  # fmt: skip
     labelset: LabelSet = parquet.read_labelset(root, survey)
     palette = palette_for(labelset)
     lines = []
-    shown = 0
-    for image in images.itertuples(index=False):
-        if shown == OVERLAYS_PER_SURVEY:
-            break
-        if not store.has(survey, image.image_id):
-            continue
+    for image in shown:
         mask, _ = store.read(survey, image.image_id)
         pixels = read_image(image.uri, name=image.uri)
         rows = points[points.image_id == image.image_id]
@@ -118,7 +118,6 @@ def _overlay_lines(catalog: Catalog, survey: str) -> list[str]:
         lines.append("")
         lines.append(f"![{image.name}](data:image/png;base64,{_small_png_base64(panel)})")
         lines.append("")
-        shown += 1
     return lines
 
 

@@ -64,3 +64,4 @@ def test_deployment_run_on_a_real_server(tmp_path, suim_dir):
     assert sorted(store.index(kind="propagated", survey=SURVEY)["image_id"]) == sorted(
         images["image_id"]
     )
+    assert len(list(Path(root, "reports", SURVEY).glob("*_overlay.png"))) == 2  # the report's

@@ -240,6 +240,30 @@ def test_parquet_schema_version_and_dictionary_codes(tmp_path):
     assert not list(Path(tmp_path).rglob(".tmp-*"))
 
 
+def test_read_table_keeps_only_the_named_images_and_columns(tmp_path):
+    """What the run report reads: the points of a few images, not the survey's whole table."""
+    frame = pd.DataFrame(
+        {
+            "image_id": ["a", "b", "c", "b"],
+            "row": [1, 2, 3, 4],
+            "column": [5, 6, 7, 8],
+            "label_code": ["Porit", "CCA", "Porit", "Sand"],
+            "class_index": [1, 2, 1, 3],
+            "annotator": [None] * 4,
+            "date": [None] * 4,
+            "origin": ["annotated"] * 4,
+        }
+    )
+    parquet.write_part(tmp_path, "points", "reef", frame)
+    parquet.write_part(tmp_path, "points", "other", frame.assign(row=frame["row"] + 100))
+    columns = ["image_id", "row", "class_index"]
+    picked = parquet.read_table(tmp_path, "points", "reef", columns, image_ids=["b", "c"])
+    assert list(picked.columns) == columns
+    assert sorted(picked["row"]) == [2, 3, 4]
+    assert parquet.read_table(tmp_path, "points", "reef", columns, image_ids=[]).empty
+    assert len(parquet.read_table(tmp_path, "points", None, columns, image_ids=["a"])) == 2
+
+
 def test_prepared_store_is_only_opened_by_writers(tmp_path):
     """The flow creates the store and the survey group once, before its shards start; writers
     then only open it (two writers both creating a fresh store race, on S3 fatally)."""

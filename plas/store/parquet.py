@@ -172,13 +172,18 @@ def write_part(
 
 
 def read_table(
-    root: str | Path, table: str, survey: str | None = None, columns: Sequence[str] | None = None
+    root: str | Path,
+    table: str,
+    survey: str | None = None,
+    columns: Sequence[str] | None = None,
+    image_ids: Sequence[str] | None = None,
 ) -> pd.DataFrame:
-    """All parts of ``table`` (optionally one survey) with a ``survey`` column, or only
-    ``columns``; empty if none."""
+    """All parts of ``table`` (optionally one survey, optionally only the rows of
+    ``image_ids``) with a ``survey`` column, or only ``columns``; empty if none."""
     fs, folder = table_dir(root, table)
     partitions = pa.schema([("survey", pa.string())])
-    return read_partitioned(fs, folder, SCHEMAS[table], partitions, {"survey": survey}, columns)
+    where = {"survey": survey, "image_id": None if image_ids is None else list(image_ids)}
+    return read_partitioned(fs, folder, SCHEMAS[table], partitions, where, columns)
 
 
 def read_partitioned(
@@ -186,12 +191,13 @@ def read_partitioned(
     folder: str,
     schema: pa.Schema,
     partitions: pa.Schema,
-    equal: dict[str, str | None],
+    equal: dict[str, str | list[str] | None],
     columns: Sequence[str] | None = None,
 ) -> pd.DataFrame:
     """Every part under a hive-partitioned ``folder`` (``schema`` plus the ``partitions``
     columns, or only ``columns``), keeping the rows whose columns equal the values in ``equal``
-    that are not None; an empty frame of those columns if the folder does not exist."""
+    that are not None (or are among them, for a list); an empty frame of those columns if the
+    folder does not exist."""
     full = schema
     for partition in partitions:
         full = full.append(partition)
@@ -208,7 +214,11 @@ def read_partitioned(
     where = None
     for column, value in equal.items():
         if value is not None:
-            term = ds.field(column) == value
+            term = (
+                ds.field(column).isin(pa.array(value, pa.string()))
+                if isinstance(value, list)
+                else ds.field(column) == value
+            )
             where = term if where is None else where & term
     columns = None if columns is None else list(columns)
     return dataset.to_table(columns=columns, filter=where).to_pandas()
