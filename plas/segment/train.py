@@ -17,7 +17,8 @@ trained) and a frozen encoder all reach 6-7 validation mIoU. Not for want of ste
 model scores 16 mIoU on its own training photos, but a linear classifier on the frozen encoder's
 features (300 Adam steps, no decoder) scores about 60 there and still only 7-9 on held-out
 photos (bench/stage_two_probe.py): these features tell little about a photo they were not
-fitted on.
+fitted on, nor about the right half of a tile whose left half they were fitted on (11 mIoU):
+the fit is mostly memorised layout, not a pairing or resizing bug.
 
 Two levers against the photo-to-photo shift, both off by default: a per-channel colour jitter
 of the training crops (``channel_gain_jitter``, ``channel_offset_jitter``) and class weights in
