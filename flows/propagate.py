@@ -302,8 +302,9 @@ def _publish_table(summary: PropagationSummary) -> None:
 
 
 def _publish_choice(survey: str, choice: AutoChoice) -> None:
-    """What ``auto`` chose, every candidate's held-out scores, and the accuracy the survey's
-    masks can expect, as a table artifact (one row per candidate, the chosen one marked)."""
+    """What ``auto`` chose, every candidate's held-out scores and lead over the default, and the
+    accuracy the survey's masks can expect, as a table artifact (one row per candidate, the
+    chosen one marked)."""
     estimate = choice.estimate
     rows = [
         {
@@ -311,6 +312,8 @@ def _publish_choice(survey: str, choice: AutoChoice) -> None:
             "conflict factor": score.candidate.conflict_factor,
             "held-out accuracy": round(100 * score.accuracy, 1),
             "held-out class recall": round(100 * score.class_recall, 1),
+            "lead over default": round(100 * score.lead, 1),
+            "standard error of the lead": round(100 * score.lead_se, 1),
             "chosen": score.candidate == choice.chosen,
         }
         for score in choice.scores
@@ -319,13 +322,15 @@ def _publish_choice(survey: str, choice: AutoChoice) -> None:
         rows,
         key=f"auto-{_artifact_slug(survey)}",
         description=(
-            f"{survey}: {choice.chosen.rule}, conflict factor {choice.chosen.conflict_factor:g}, "
-            f"chosen on {choice.held_out_points} held-out points of {len(choice.image_ids)} "
-            f"images (measured from {estimate.given_per_image:.1f} points per image). Expected "
-            f"at the survey's {estimate.points_per_image:.1f} points per image: point accuracy "
+            f"{survey}: {choice.chosen.rule}, conflict factor {choice.chosen.conflict_factor:g} "
+            f"(default {choice.default.rule}, {choice.default.conflict_factor:g}, kept unless "
+            f"another leads it clearly), chosen on {choice.held_out_points} held-out points of "
+            f"{len(choice.image_ids)} images, each point held out once (measured from "
+            f"{estimate.given_per_image:.1f} points per image). Expected at the survey's "
+            f"{estimate.points_per_image:.1f} points per image: point accuracy "
             f"{100 * estimate.accuracy:.1f} % (standard error {100 * estimate.accuracy_se:.1f}), "
-            f"mean class recall "
-            f"{100 * estimate.class_recall:.1f} % (extrapolated in log density from "
+            f"mean class recall {100 * estimate.class_recall:.1f} % (each image scored with the "
+            f"setting chosen on the others, extrapolated in log density from "
             f"{estimate.thinned_per_image:.1f} and {estimate.given_per_image:.1f} points)"
         ),
     )

@@ -117,8 +117,8 @@ class EngineConfig(Strict):
 
 
 class AutoConfig(Strict):
-    """``unlabelled_rule: auto``: the candidates a survey chooses among, and how much of its own
-    points it holds out to choose (:mod:`plas.engine.auto`)."""
+    """``unlabelled_rule: auto``: the candidates a survey chooses among, the setting it keeps
+    unless the evidence is clear, and how its own points are held out (:mod:`plas.engine.auto`)."""
 
     rules: tuple[UnlabelledRule, ...] = Field(
         ("similarity", "features", "graph", "survey"),
@@ -131,14 +131,30 @@ class AutoConfig(Strict):
         description="candidate factors on every member's conflict weight, each at every "
         "density (the chosen one replaces the density schedule); a tie goes to the first",
     )
-    held_out_fraction: float = Field(
-        0.25, gt=0, le=0.5, description="share of each sampled image's points held out"
+    default_rule: UnlabelledRule = Field(
+        "similarity", description="the rule kept unless another candidate clearly beats it"
+    )
+    default_conflict_factor: float = Field(
+        1.0, description="the conflict factor kept with default_rule (1: the members' weights)"
+    )
+    switch_margin: float = Field(
+        2.0,
+        ge=0,
+        description="a candidate replaces the default only if its held-out accuracy leads the "
+        "default's by at least this many standard errors of the lead (paired on the same "
+        "points, images as clusters): with 10-25 points per image the best score is mostly luck",
+    )
+    folds: int = Field(
+        4,
+        ge=2,
+        description="each sampled image's points are dealt into this many seeded folds, each "
+        "held out in turn, so every point is scored once",
     )
     max_images: int = Field(
         8,
         ge=1,
         description="images (seeded sample of those with two points or more) propagated per "
-        "candidate factor: bounds auto's cost per survey",
+        "candidate factor and fold: bounds auto's cost per survey",
     )
     classifier_images: int = Field(
         64,
@@ -147,6 +163,17 @@ class AutoConfig(Strict):
         "classifier (the run's own classifier uses every image)",
     )
     seed: int = 0
+
+    @model_validator(mode="after")
+    def _default_is_a_candidate(self) -> AutoConfig:
+        if self.default_rule not in self.rules:
+            raise ValueError(f"default_rule {self.default_rule!r} is not among rules {self.rules}")
+        if self.default_conflict_factor not in self.conflict_factors:
+            raise ValueError(
+                f"default_conflict_factor {self.default_conflict_factor:g} is not among "
+                f"conflict_factors {self.conflict_factors}"
+            )
+        return self
 
 
 class PropagationConfig(Strict):

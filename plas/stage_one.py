@@ -115,6 +115,8 @@ def record_estimate(root: str, survey: str, choice: AutoChoice, settings_key: st
             "thinned_per_image": estimate.thinned_per_image,
             "accuracy_given": estimate.accuracy_given,
             "recall_given": estimate.recall_given,
+            "accuracy_chosen": estimate.accuracy_chosen,
+            "recall_chosen": estimate.recall_chosen,
             "accuracy_thinned": estimate.accuracy_thinned,
             "recall_thinned": estimate.recall_thinned,
             "estimated_accuracy": estimate.accuracy,

@@ -15,10 +15,19 @@ import plas.images
 import plas.labels.masks
 from plas.catalog import load_catalog
 from plas.config import AutoConfig, EngineConfig, PropagationConfig
-from plas.engine.auto import Candidate, Score, extrapolate, hold_out, sample_order
+from plas.engine.auto import (
+    Candidate,
+    Score,
+    extrapolate,
+    nested_predictions,
+    pick,
+    point_ranks,
+    sample_order,
+)
 from plas.engine.features import build_encoder
 from plas.engine.pipeline import propagate
 from plas.images import read_image
+from plas.labels.points import Points
 from plas.metrics import confusion_matrix, scores
 from plas.stage_one import AUTO_SETTINGS_KEY, choose_jobs_settings, survey_jobs, survey_points_key
 from support.suim import SURVEY, add_images, ingest, suim_names, write_catalog
@@ -38,8 +47,9 @@ def survey(tmp_path, suim_dir):
 
 def test_auto_reads_only_the_survey_images_and_points_never_a_dense_mask(survey, monkeypatch):
     """Checked, not assumed: every file auto opens is one of the survey's images, no mask
-    reader runs (the masks are gone too), the held-out points are the survey's own, and the
-    'survey' candidate's classifier is fitted without them."""
+    reader runs (the masks are gone too), every point of a sampled image is held out exactly
+    once and never given in the same propagation, and each 'survey' classifier is fitted
+    without the points it is scored on."""
     jobs = survey_jobs(load_catalog(survey), SURVEY)
     shutil.rmtree(survey.parent / "masks")  # the dense ground truth: nothing left to read
 
@@ -55,14 +65,25 @@ def test_auto_reads_only_the_survey_images_and_points_never_a_dense_mask(survey,
         return read_image(uri, **kwargs)
 
     monkeypatch.setattr(plas.images, "read_image", spy_read)
-    held: dict[str, object] = {}
+    ranked: dict[str, object] = {}
 
-    def spy_hold_out(points, image_id, fraction, seed):
-        given, out = hold_out(points, image_id, fraction, seed)
-        held[image_id] = (points, given, out)
-        return given, out
+    def spy_ranks(points, image_id, seed):
+        ranks = point_ranks(points, image_id, seed)
+        ranked[image_id] = (points, ranks)
+        return ranks
 
-    monkeypatch.setattr(auto_module, "hold_out", spy_hold_out)
+    monkeypatch.setattr(auto_module, "point_ranks", spy_ranks)
+    propagations: list[tuple[set, set]] = []
+    predict = auto_module._held_out_predictions
+
+    def spy_predict(image, given, held, *args):
+        propagations.append((
+            set(zip(given.rows, given.cols, given.classes)),
+            set(zip(held.rows, held.cols, held.classes)),
+        ))  # fmt: skip
+        return predict(image, given, held, *args)
+
+    monkeypatch.setattr(auto_module, "_held_out_predictions", spy_predict)
     fitted: list[int] = []
     fit = auto_module.fit_survey_classifier
 
@@ -77,23 +98,31 @@ def test_auto_reads_only_the_survey_images_and_points_never_a_dense_mask(survey,
     uris = {job.uri for job in jobs}
     assert opened and set(opened) <= uris
     points_of = {job.image_id: job.points for job in jobs}
-    assert set(held) == set(choice.image_ids) and len(held) == 2
-    for image_id, (points, given, out) in held.items():
+    assert set(ranked) == set(choice.image_ids) and len(ranked) == 2
+    own: set = set()
+    for image_id, (points, ranks) in ranked.items():
         assert points == points_of[image_id]  # the survey's own points, as stored
-        own = set(zip(points.rows, points.cols, points.classes))
-        given_set = set(zip(given.rows, given.cols, given.classes))
-        out_set = set(zip(out.rows, out.cols, out.classes))
-        assert out_set and given_set and out_set <= own and given_set | out_set == own
-        assert not given_set & out_set
-    assert choice.held_out_points == sum(len(out) for _, _, out in held.values())
-    # Every point of the survey fits the classifier except the held-out ones.
-    assert fitted == [sum(len(job.points) for job in jobs) - choice.held_out_points]
+        assert sorted(ranks) == list(range(len(points)))  # folds and halves partition them
+        own |= set(zip(points.rows, points.cols, points.classes))
+    held_once = [held for given, held in propagations]
+    for given, held in propagations:
+        assert held and given and not given & held and given | held <= own
+    factors = len(CONFIG.auto.conflict_factors)
+    folds = held_once[: 2 * CONFIG.auto.folds * factors : factors]  # one per image and fold
+    assert sorted(p for held in folds for p in held) == sorted(own)  # every point once
+    assert choice.held_out_points == len(own) == 48
+    # Each classifier is fitted on every point of the survey but those it is scored on: one per
+    # fold, then one per half.
+    total = sum(len(job.points) for job in jobs)
+    ranks = np.concatenate([ranks for _, ranks in ranked.values()])
+    expected = [total - np.sum(ranks % CONFIG.auto.folds == k) for k in range(4)]
+    assert fitted == expected + [total - np.sum(ranks % 2 == h) for h in range(2)]
 
 
 def test_scores_are_the_engine_own_masks_and_the_choice_is_deterministic(survey):
-    """Re-labelling one propagation per factor with each rule gives exactly the masks that
-    propagating with that rule gives; the winner is the best held-out accuracy; a second run
-    chooses the same."""
+    """Re-labelling one propagation per fold and factor with each rule gives exactly the masks
+    that propagating with that rule gives; the choice is the margin rule on those scores; a
+    second run chooses the same."""
     config = CONFIG.model_copy(
         update={"auto": AutoConfig(max_images=2, rules=("similarity", "features", "graph"))}
     )
@@ -102,21 +131,30 @@ def test_scores_are_the_engine_own_masks_and_the_choice_is_deterministic(survey)
     choice = choose_jobs_settings(jobs, config, 8, encoder=encoder)
 
     by_id = {job.image_id: job for job in jobs}
-    splits = [hold_out(by_id[i].points, i, 0.25, 0) for i in choice.image_ids]
     images = [read_image(by_id[i].uri) for i in choice.image_ids]
-    truth = np.concatenate([out.classes for _, out in splits])
+    points = [by_id[i].points for i in choice.image_ids]
+    folds = [point_ranks(p, i, 0) % 4 for p, i in zip(points, choice.image_ids, strict=True)]
+    truth = np.concatenate([p.classes for p in points])
     assert len(choice.scores) == 6
     for score in choice.scores:
         direct = score.candidate.apply(config)
-        predicted = np.concatenate([
-            propagate(image, given, direct, encoder=encoder).mask[out.rows, out.cols]
-            for image, (given, out) in zip(images, splits, strict=True)
-        ])  # fmt: skip
-        expected = scores(confusion_matrix(predicted, truth, 8))
+        predicted = []
+        for image, image_points, fold in zip(images, points, folds, strict=True):
+            values = np.zeros(len(image_points), np.int64)
+            for k in range(4):
+                given = image_points.rows[fold != k], image_points.cols[fold != k]
+                mask = propagate(
+                    image, Points(*given, image_points.classes[fold != k]), direct,
+                    encoder=encoder,
+                ).mask  # fmt: skip
+                values[fold == k] = mask[image_points.rows[fold == k], image_points.cols[fold == k]]
+            predicted.append(values)
+        expected = scores(confusion_matrix(np.concatenate(predicted), truth, 8))
         assert (score.accuracy, score.class_recall) == (expected.pa, expected.mpa)
-    best = max((s.accuracy, s.class_recall) for s in choice.scores)
+    default = next(s for s in choice.scores if s.candidate == Candidate("similarity", 1.0))
+    assert choice.default == default.candidate and default.lead == 0
     winner = next(s for s in choice.scores if s.candidate == choice.chosen)
-    assert (winner.accuracy, winner.class_recall) == best
+    assert winner is default or winner.lead >= 2 * winner.lead_se > 0
 
     again = choose_jobs_settings(jobs, config, 8, encoder=encoder)
     assert {**again.to_json(), "seconds": 0} == {**choice.to_json(), "seconds": 0}
@@ -142,12 +180,9 @@ def test_a_grown_survey_chooses_again_from_a_sample_that_mostly_stays(survey, su
     assert [i for i in grown_order if i in order] == order  # the new image only slots in
 
 
-def test_hold_out_keeps_a_point_on_each_side_and_too_few_points_are_refused():
-    from plas.labels.points import Points
-
+def test_two_points_are_one_each_side_and_too_few_points_are_refused():
     two = Points(np.array([1, 2]), np.array([3, 4]), np.array([0, 1]))
-    given, out = hold_out(two, "image", 0.25, 0)
-    assert (len(given), len(out)) == (1, 1)
+    assert sorted(point_ranks(two, "image", 0) % 4) == [0, 1]  # two folds of one point
     assert sample_order(["a", "b", "c"], [1, 2, 0], 0) == [1]
     image = np.zeros((32, 32, 3), np.uint8)
     one = Points(np.array([1]), np.array([1]), np.array([0]))
@@ -155,18 +190,51 @@ def test_hold_out_keeps_a_point_on_each_side_and_too_few_points_are_refused():
         auto_module.choose_settings([image], [one], ["a"], CONFIG, 2, encoder=None)
 
 
-def test_the_estimate_extrapolates_in_log_density_and_never_below_what_was_measured():
+def _predictions(correct: list[list[int]], points: int = 20):
+    """Per image, predictions right on the first ``correct[i]`` of ``points`` points of class 1."""
+    return [np.where(np.arange(points) < c, 1, 0) for c in correct]
+
+
+def test_a_candidate_replaces_the_default_only_with_a_clear_paired_lead():
+    default, other = Candidate("similarity", 1.0), Candidate("features", 1.0)
+    truth = [np.ones(20, np.int64)] * 4
+    noisy = {default: _predictions([10, 14, 10, 12]), other: _predictions([16, 10, 13, 12])}
+    chosen, scored = pick(noisy, truth, default, 2.0, 2)
+    lead = next(s for s in scored if s.candidate == other)
+    assert lead.accuracy > scored[0].accuracy and lead.lead == pytest.approx(5 / 80)
+    assert lead.lead < 2 * lead.lead_se and chosen == default  # ahead, but within the noise
+    assert pick(noisy, truth, default, 0.0, 2)[0] == other  # no margin: the best score wins
+    clear = {default: _predictions([10, 10, 10, 10]), other: _predictions([13, 12, 14, 13])}
+    assert pick(clear, truth, default, 2.0, 2)[0] == other
+    assert pick(clear, truth, default, 2.0, 2, images=[0])[0] == default  # one image: no spread
+
+
+def test_the_fair_estimate_scores_each_image_with_what_the_others_chose():
+    """A candidate that wins only on one image (by luck) does not score that image: the other
+    images chose the default."""
+    default, lucky = Candidate("similarity", 1.0), Candidate("features", 1.0)
+    truth = [np.ones(20, np.int64)] * 4
+    predicted = {default: _predictions([10, 10, 10, 10]), lucky: _predictions([20, 10, 10, 10])}
+    fair = nested_predictions(predicted, truth, default, 0.0, 2)
+    assert [int(f.sum()) for f in fair] == [10, 10, 10, 10]  # the default everywhere
+    assert pick(predicted, truth, default, 0.0, 2)[0] == lucky  # what it would claim instead
+
+
+def test_the_estimate_carries_the_fair_score_by_the_chosen_gain_in_log_density():
     candidate = Candidate("graph", 1.0)
-    given, thinned = Score(candidate, 0.8, 0.6), Score(candidate, 0.7, 0.65)
+    fair, chosen, thinned = (
+        Score(candidate, 0.75, 0.62), Score(candidate, 0.8, 0.6), Score(candidate, 0.7, 0.65)
+    )  # fmt: skip
     estimate = extrapolate(
-        given, thinned, points_per_image=24, given_per_image=18, thinned_per_image=9
+        fair, chosen, thinned, points_per_image=24, given_per_image=18, thinned_per_image=12
     )
-    reach = math.log(24 / 18) / math.log(18 / 9)
-    assert estimate.accuracy == pytest.approx(0.8 + 0.1 * reach)
-    assert estimate.class_recall == 0.6  # fewer points scored better: no correction
+    reach = math.log(24 / 18) / math.log(18 / 12)
+    assert estimate.accuracy == pytest.approx(0.75 + 0.1 * reach)
+    assert estimate.accuracy_chosen == 0.8 and estimate.accuracy_given == 0.75
+    assert estimate.class_recall == 0.62  # fewer points scored better: no correction
     capped = extrapolate(
-        Score(candidate, 0.99, 0.5), Score(candidate, 0.5, 0.5),
-        points_per_image=300, given_per_image=225, thinned_per_image=112,
+        Score(candidate, 0.99, 0.5), Score(candidate, 0.99, 0.5), Score(candidate, 0.5, 0.5),
+        points_per_image=300, given_per_image=225, thinned_per_image=150,
     )  # fmt: skip
     assert capped.accuracy == 1.0
 
@@ -174,17 +242,22 @@ def test_the_estimate_extrapolates_in_log_density_and_never_below_what_was_measu
 def test_the_standard_error_counts_images_not_points():
     from plas.engine.auto import clustered_standard_error
 
-    right, wrong = np.array([1, 2]), np.array([0, 0])
-    truth = [np.array([1, 2]), np.array([1, 2])]
-    # p = 1/2; per image (c_i - p n_i) = +1, -1; sqrt(2/1 * 2) / 4 points
-    assert clustered_standard_error([right, wrong], truth) == pytest.approx(0.5)
-    assert clustered_standard_error([right, right], truth) == 0.0
-    assert clustered_standard_error([right], truth[:1]) == 0.0  # one image: no spread to measure
+    counts = np.array([2.0, 2.0])
+    # two images of 2 points, all right and all wrong: p = 1/2; per image (c_i - p n_i) = +1, -1;
+    # sqrt(2/1 * 2) / 4 points
+    assert clustered_standard_error(np.array([2.0, 0.0]), counts) == pytest.approx(0.5)
+    assert clustered_standard_error(np.array([2.0, 2.0]), counts) == 0.0
+    assert clustered_standard_error(np.array([2.0]), counts[:1]) == 0.0  # one image: no spread
+
+
+def test_the_default_must_be_a_candidate():
+    with pytest.raises(ValueError, match="default_rule"):
+        AutoConfig(rules=("graph", "survey"))
+    with pytest.raises(ValueError, match="default_conflict_factor"):
+        AutoConfig(default_conflict_factor=0.1)
 
 
 def test_the_engine_refuses_auto_unresolved(suim_dir):
-    from plas.labels.points import Points
-
     image = read_image(sorted((suim_dir / "images").glob("*.jpg"))[0])
     with pytest.raises(ValueError, match="resolve it first"):
         propagate(image, Points(np.array([5]), np.array([5]), np.array([0])), CONFIG)

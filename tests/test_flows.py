@@ -454,6 +454,8 @@ def test_auto_chooses_once_per_survey_records_it_and_a_grown_survey_chooses_agai
     key = survey_points_key(AUTO_SETTINGS_KEY, survey_jobs(load_catalog(catalog), SURVEY))
     assert (estimate.rule, estimate.settings_key) == (chosen, key)
     assert estimate.estimated_accuracy == first.auto["estimate"]["accuracy"]
+    assert estimate.accuracy_chosen == first.auto["estimate"]["accuracy_chosen"]
+    assert first.auto["default_rule"] == "similarity"
     written = stored(catalog)
 
     second = propagate_survey(params)

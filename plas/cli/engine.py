@@ -296,7 +296,8 @@ def _propagate_in_batches(
         estimate = choice.estimate
         print(
             f"auto chose {choice.chosen.rule}, conflict factor {choice.chosen.conflict_factor:g} "
-            f"on {choice.held_out_points} held-out points of {len(choice.image_ids)} images; "
+            f"(default {choice.default.rule}, {choice.default.conflict_factor:g}) on "
+            f"{choice.held_out_points} held-out points of {len(choice.image_ids)} images; "
             f"expected point accuracy {100 * estimate.accuracy:.1f} % (standard error "
             f"{100 * estimate.accuracy_se:.1f}), mean class recall "
             f"{100 * estimate.class_recall:.1f} % at {estimate.points_per_image:.1f} points "

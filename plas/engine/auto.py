@@ -2,47 +2,46 @@
 
 No single setting serves every survey (on EilatMixx the cross-validation picked ``similarity``,
 on the Moorea export ``survey`` gained most), and every survey has points of its own to choose
-with. :func:`choose_settings` holds out a seeded share of the points of a few sampled images,
-propagates each candidate (unlabelled rule x conflict factor, :class:`plas.config.AutoConfig`)
-from the rest, and keeps the candidate with the best held-out point accuracy (ties: mean class
-recall, then the order the candidates are listed in). Only the points given to it are read:
-never a dense mask, never another survey.
+with. :func:`choose_settings` deals each sampled image's points into ``AutoConfig.folds`` seeded
+folds and holds each out in turn, propagating every candidate (unlabelled rule x conflict
+factor, :class:`plas.config.AutoConfig`) from the image's other points, so every point of the
+sample is scored once. Only the points given to it are read: never a dense mask, never another
+survey.
 
-Work is shared: the superpixels depend on the conflict factor but not on the unlabelled rule, so
-each sampled image is propagated once per factor and every rule re-labels that propagation's
-segments (:func:`plas.engine.propagate.segment_classes`, the engine's own rule code).
+The choice keeps the default setting (``default_rule``, ``default_conflict_factor``) unless a
+candidate's held-out accuracy leads it by ``switch_margin`` standard errors of the lead (2 by
+default): the lead is paired (both settings on the same points) and its error counts images,
+not points, as independent. At 10-25 points per image a few dozen held-out points cannot tell
+settings a few points apart, and choosing the best score alone picked noise (below).
 
-The same held-out points give the accuracy the survey's masks can expect (:class:`Estimate`).
-They measure it at a lower density than the run's (a share of the points is held out), so the
-winner is measured twice, from all given points and from half of them, and the accuracy is
-extrapolated linearly in log(points per image) from those two densities to the full one:
+Work is shared: the superpixels depend on the given points and the conflict factor but not on
+the unlabelled rule, so each sampled image is propagated once per fold and factor, and every
+rule re-labels that propagation's segments (:func:`plas.engine.propagate.segment_classes`, the
+engine's own rule code); the image's features are computed once.
+
+The same held-out points give the accuracy the survey's masks can expect (:class:`Estimate`),
+but not as the winner's own score, which keeps the luck that made it win. The fair score is
+nested: each sampled image is scored with the setting the same rule chooses on the other
+sampled images (leave one image out), so no point both chooses and scores; it measures the
+choosing procedure, which is what the survey's masks get. It is measured at a lower density than
+the run's (a fold is held out), so the chosen setting is also run from half of each image's
+points (each half held out in turn, on the same points), and the fair score is carried to the
+full density by the chosen setting's gain per step of log(points per image) between the two:
 accuracy grows about linearly in log density over 10-300 points (issue 16's table: 33, 42, 64,
-75 mIoU at 10, 25, 100, 300). The slope is taken as no less than 0 (more points do not make masks
-worse on average) and the result is capped at 1. The estimate carries the standard error of
-the held-out accuracy, with images as clusters: with 10 points per image and 8 images only some
-20 points are held out, and the error bar says how far to trust the number.
+75 mIoU at 10, 25, 100, 300). The gain is taken as no less than 0 (more points do not make
+masks worse on average) and the result is capped at 1. The estimate carries the standard error
+of the fair score, with images as clusters.
 
-Cost: ``max_images`` x (len(conflict_factors) + 1) propagations per survey (24 at the defaults)
-plus the ``survey`` candidate's point features. Measured (``bench/stage_one_cv.py --auto
---max-side 345``, EilatMixx, each of 3 photo folds a survey of about 16 tiles, one CPU thread on
-a shared 2-core machine): 72 s per survey at 10 points per image, 109 s at 25. On those folds
-auto scored 28.2 +- 1.8 mIoU at 10 points (3 draws) and 41.7 +- 0.4 at 25 (2 draws), against
-32.6 +- 1.4 and 44.3 +- 1.8 for ``similarity``: with 20-50 held-out points per survey the choice
-is mostly noise (it picked ``features``, the worst rule there, in 4 of 9 surveys at 10 points),
-and the estimate is optimistic (+9.2 and +5.4 points over the pixel accuracy measured on the
-dense masks: the winner's held-out score keeps the luck that made it win). Hence ``auto`` is not
-the default. On the Moorea export (``--moorea --auto --splits 1``, 21 photos at 690 px, half of
-each photo's points given) it chose ``survey`` (the rule issue 16 found best there) on 198
-held-out points in 321 s: 71.2 % held-out accuracy against 70.2 for the default and 69.1 for
-nearest point, estimated 70.1 +- 4.3; its mean class recall estimate (56.4 against 33.8
-measured) counts only the classes a few hundred held-out points hit, and is not to be trusted.
+Cost: ``max_images`` x (``folds`` x len(conflict_factors) + 2) propagations per survey (80 at
+the defaults) plus one feature pass per image and the ``survey`` candidate's classifiers (one
+per fold and half).
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -92,23 +91,34 @@ def _scaled(member: MemberConfig, factor: float) -> MemberConfig:
 
 @dataclass(frozen=True)
 class Score:
-    """A candidate's held-out point accuracy and mean class recall (fractions)."""
+    """A candidate's held-out point accuracy and mean class recall (fractions), and its lead in
+    accuracy over the default setting with the lead's standard error (paired on the same points,
+    images as clusters: :func:`clustered_standard_error`)."""
 
     candidate: Candidate
     accuracy: float
     class_recall: float
+    lead: float = 0.0
+    lead_se: float = 0.0
 
 
 @dataclass(frozen=True)
 class Estimate:
-    """Accuracy and mean class recall the survey's masks can expect at ``points_per_image``,
-    extrapolated from the winner's scores at ``given_per_image`` and ``thinned_per_image``."""
+    """Accuracy and mean class recall the survey's masks can expect at ``points_per_image``.
+
+    ``accuracy_given`` is the fair score at ``given_per_image``: each sampled image scored with
+    the setting chosen on the other images, so no point both chooses and scores. The chosen
+    setting's own held-out score (``accuracy_chosen``, optimistic: it won on those points) and its
+    score from half the points on the same points (``accuracy_thinned``) give only the slope in
+    log density that carries the fair score to the full density."""
 
     points_per_image: float
     given_per_image: float
     thinned_per_image: float
     accuracy_given: float
     recall_given: float
+    accuracy_chosen: float
+    recall_chosen: float
     accuracy_thinned: float
     recall_thinned: float
     accuracy: float
@@ -118,9 +128,11 @@ class Estimate:
 
 @dataclass(frozen=True)
 class AutoChoice:
-    """What :func:`choose_settings` chose, every candidate's scores, and the estimate."""
+    """What :func:`choose_settings` chose, the default it kept or replaced, every candidate's
+    scores, and the estimate."""
 
     chosen: Candidate
+    default: Candidate
     scores: tuple[Score, ...]
     estimate: Estimate
     image_ids: tuple[str, ...]
@@ -132,6 +144,8 @@ class AutoChoice:
         return {
             "rule": self.chosen.rule,
             "conflict_factor": self.chosen.conflict_factor,
+            "default_rule": self.default.rule,
+            "default_conflict_factor": self.default.conflict_factor,
             "images": len(self.image_ids),
             "held_out_points": self.held_out_points,
             "seconds": round(self.seconds, 3),
@@ -142,6 +156,8 @@ class AutoChoice:
                     "conflict_factor": s.candidate.conflict_factor,
                     "accuracy": s.accuracy,
                     "class_recall": s.class_recall,
+                    "lead": s.lead,
+                    "lead_se": s.lead_se,
                 }
                 for s in self.scores
             ],
@@ -158,23 +174,15 @@ def sample_order(
     return sorted(eligible, key=lambda i: derive_seed(seed, f"auto-sample:{image_ids[i]}"))
 
 
-def hold_out(points: Points, image_id: str, fraction: float, seed: int) -> tuple[Points, Points]:
-    """The points given to propagation and those held out (at least one each, for two points
-    or more), by a permutation seeded from the image id."""
-    count = len(points)
-    held = min(max(1, round(fraction * count)), count - 1)
-    order = np.random.default_rng(derive_seed(seed, f"auto-hold-out:{image_id}")).permutation(count)
-    return _subset(points, order[held:]), _subset(points, order[:held])
-
-
-def thin(points: Points, image_id: str, seed: int) -> Points:
-    """Half of ``points`` (at least one), seeded from the image id: the second, lower density
-    of the estimate."""
-    keep = max(1, len(points) // 2)
-    order = np.random.default_rng(derive_seed(seed, f"auto-thin:{image_id}")).permutation(
+def point_ranks(points: Points, image_id: str, seed: int) -> np.ndarray:
+    """Each point's place [P] in a permutation seeded from the image id: a point is in fold
+    ``rank % folds`` and in half ``rank % 2``, so folds and halves are as even as they can be."""
+    order = np.random.default_rng(derive_seed(seed, f"auto-hold-out:{image_id}")).permutation(
         len(points)
     )
-    return _subset(points, order[:keep])
+    ranks = np.empty(len(points), np.int64)
+    ranks[order] = np.arange(len(points))
+    return ranks
 
 
 def _subset(points: Points, index: np.ndarray) -> Points:
@@ -201,64 +209,124 @@ def choose_settings(
     auto = config.auto
     if not images or any(len(p) < MIN_POINTS for p in points):
         raise ValueError("auto needs sampled images with two points or more each")
-    splits = [
-        hold_out(p, i, auto.held_out_fraction, auto.seed)
-        for p, i in zip(points, image_ids, strict=True)
-    ]
-    given = [g for g, _ in splits]
-    truth = np.concatenate([held.classes for _, held in splits])
-    classifier = _candidate_classifier(
-        images, given, config, num_classes, encoder, device, classifier_points
+    ranks = [point_ranks(p, i, auto.seed) for p, i in zip(points, image_ids, strict=True)]
+    folds, halves = [r % auto.folds for r in ranks], [r % 2 for r in ranks]
+    classifiers = _split_classifiers(
+        images, points, (folds, halves), config, num_classes, encoder, device, classifier_points
     )
     candidates = [
         Candidate(rule, factor)
         for rule in auto.rules
         for factor in auto.conflict_factors
-        if rule != "survey" or classifier is not None
+        if rule != "survey" or classifiers is not None
     ]
     if not candidates:
         raise ValueError("no candidate left: 'survey' alone needs points of two classes")
-    predicted: dict[Candidate, list[np.ndarray]] = {c: [] for c in candidates}
-    for image, (image_given, held) in zip(images, splits, strict=True):
-        for factor in auto.conflict_factors:
-            same_factor = [c for c in candidates if c.conflict_factor == factor]
-            found = _held_out_predictions(
-                image, image_given, held, same_factor, config, encoder, device, classifier
-            )
-            for candidate, values in found.items():
-                predicted[candidate].append(values)
-    scored = tuple(_score(c, np.concatenate(predicted[c]), truth, num_classes) for c in candidates)
-    best = max(range(len(scored)), key=lambda i: (scored[i].accuracy, scored[i].class_recall, -i))
-    winner = scored[best]
-    fewer = [thin(g, i, auto.seed) for g, i in zip(given, image_ids, strict=True)]
-    thinned = [
-        _held_out_predictions(
-            image, image_fewer, held, [winner.candidate], config, encoder, device, classifier
-        )[winner.candidate]
-        for image, image_fewer, (_, held) in zip(images, fewer, splits, strict=True)
-    ]
+    default = Candidate(auto.default_rule, auto.default_conflict_factor)
+    default = default if default in candidates else candidates[0]
+    sources = [_full_resolution_features(image, config, encoder, device) for image in images]
+    truth = [p.classes for p in points]
+
+    def out_of_fold(groups, chosen, split_classifiers):
+        return _out_of_fold(
+            images, points, groups, chosen, config, encoder, device, sources, split_classifiers
+        )
+
+    predicted = out_of_fold(folds, candidates, classifiers and classifiers[0])
+    winner, scored = pick(predicted, truth, default, auto.switch_margin, num_classes)
+    fair = nested_predictions(predicted, truth, default, auto.switch_margin, num_classes)
+    thinned = out_of_fold(halves, [winner], classifiers and classifiers[1])[winner]
+    chosen_score = next(s for s in scored if s.candidate == winner)
     estimate = extrapolate(
-        winner,
-        _score(winner.candidate, np.concatenate(thinned), truth, num_classes),
+        _score(winner, np.concatenate(fair), np.concatenate(truth), num_classes),
+        chosen_score,
+        _score(winner, np.concatenate(thinned), np.concatenate(truth), num_classes),
         points_per_image=float(np.mean([len(p) for p in points])),
-        given_per_image=float(np.mean([len(g) for g in given])),
-        thinned_per_image=float(np.mean([len(f) for f in fewer])),
+        given_per_image=_mean_given(folds),
+        thinned_per_image=_mean_given(halves),
         accuracy_se=clustered_standard_error(
-            predicted[winner.candidate], [held.classes for _, held in splits]
+            np.array([np.sum(f == t) for f, t in zip(fair, truth, strict=True)], float),
+            np.array([t.size for t in truth], float),
         ),
     )
     return AutoChoice(
-        chosen=winner.candidate,
+        chosen=winner,
+        default=default,
         scores=scored,
         estimate=estimate,
         image_ids=tuple(image_ids),
-        held_out_points=int(truth.size),
+        held_out_points=int(sum(t.size for t in truth)),
         seconds=time.perf_counter() - started,
     )
 
 
+def pick(
+    predicted: Mapping[Candidate, Sequence[np.ndarray]],
+    truth: Sequence[np.ndarray],
+    default: Candidate,
+    margin: float,
+    num_classes: int,
+    images: Sequence[int] | None = None,
+) -> tuple[Candidate, tuple[Score, ...]]:
+    """The setting to use and every candidate's scores, from held-out ``predicted`` classes per
+    image (of ``images``, default all) against ``truth``: the best accuracy (ties: class recall,
+    then the candidates' order) among ``default`` and the candidates whose lead over it is
+    positive and at least ``margin`` standard errors. Fewer than two images measure no spread,
+    so they keep the default."""
+    images = range(len(truth)) if images is None else images
+    if not images:
+        return default, ()
+    truth_all = np.concatenate([truth[i] for i in images])
+    counts = np.array([truth[i].size for i in images], float)
+
+    def correct(candidate: Candidate) -> np.ndarray:
+        return np.array([np.sum(predicted[candidate][i] == truth[i]) for i in images], float)
+
+    baseline = correct(default)
+    scored = []
+    for candidate, values in predicted.items():
+        result = scores(
+            confusion_matrix(np.concatenate([values[i] for i in images]), truth_all, num_classes)
+        )
+        lead = correct(candidate) - baseline
+        scored.append(
+            Score(
+                candidate,
+                result.pa,
+                result.mpa,
+                lead=float(lead.sum() / counts.sum()),
+                lead_se=clustered_standard_error(lead, counts),
+            )
+        )
+    eligible = [
+        i
+        for i, s in enumerate(scored)
+        if s.candidate == default
+        or (len(images) >= 2 and s.lead > 0 and s.lead >= margin * s.lead_se)
+    ]
+    best = max(eligible, key=lambda i: (scored[i].accuracy, scored[i].class_recall, -i))
+    return scored[best].candidate, tuple(scored)
+
+
+def nested_predictions(
+    predicted: Mapping[Candidate, Sequence[np.ndarray]],
+    truth: Sequence[np.ndarray],
+    default: Candidate,
+    margin: float,
+    num_classes: int,
+) -> list[np.ndarray]:
+    """Each image's held-out predictions under the setting :func:`pick` chooses on the other
+    images (leave one image out): a score of the choosing procedure in which no point both
+    chooses and scores, so the winner's luck does not inflate it."""
+    images = range(len(truth))
+    others = [[k for k in images if k != j] for j in images]
+    chosen = [pick(predicted, truth, default, margin, num_classes, rest)[0] for rest in others]
+    return [predicted[candidate][j] for j, candidate in zip(images, chosen, strict=True)]
+
+
 def extrapolate(
-    given: Score,
+    fair: Score,
+    chosen: Score,
     thinned: Score,
     *,
     points_per_image: float,
@@ -266,8 +334,9 @@ def extrapolate(
     thinned_per_image: float,
     accuracy_se: float = 0.0,
 ) -> Estimate:
-    """Scores at ``points_per_image`` from those at two lower densities, linear in log(points):
-    the slope per log step is at least 0 and the result at most 1 (see the module docstring)."""
+    """Scores at ``points_per_image``: the ``fair`` score plus the chosen setting's gain per log
+    step of density (``chosen`` at ``given_per_image`` against ``thinned`` at
+    ``thinned_per_image``, on the same points), taken as at least 0; at most 1."""
     if given_per_image > thinned_per_image:
         reach = math.log(points_per_image / given_per_image) / math.log(
             given_per_image / thinned_per_image
@@ -275,52 +344,104 @@ def extrapolate(
     else:  # one point per image in both: no slope to measure
         reach = 0.0
 
-    def at_full(high: float, low: float) -> float:
-        return min(1.0, high + reach * max(0.0, high - low))
+    def at_full(value: float, high: float, low: float) -> float:
+        return min(1.0, value + reach * max(0.0, high - low))
 
     return Estimate(
         points_per_image=points_per_image,
         given_per_image=given_per_image,
         thinned_per_image=thinned_per_image,
-        accuracy_given=given.accuracy,
-        recall_given=given.class_recall,
+        accuracy_given=fair.accuracy,
+        recall_given=fair.class_recall,
+        accuracy_chosen=chosen.accuracy,
+        recall_chosen=chosen.class_recall,
         accuracy_thinned=thinned.accuracy,
         recall_thinned=thinned.class_recall,
-        accuracy=at_full(given.accuracy, thinned.accuracy),
-        class_recall=at_full(given.class_recall, thinned.class_recall),
+        accuracy=at_full(fair.accuracy, chosen.accuracy, thinned.accuracy),
+        class_recall=at_full(fair.class_recall, chosen.class_recall, thinned.class_recall),
         accuracy_se=accuracy_se,
     )
 
 
-def clustered_standard_error(predicted: Sequence[np.ndarray], truth: Sequence[np.ndarray]) -> float:
-    """Standard error of the pooled accuracy of per-image ``predicted`` against ``truth``, with
-    images as clusters (points of one image are not independent): sqrt(m / (m - 1) *
-    sum_i (c_i - p n_i)^2) / N for m images, c_i correct of n_i points, p = sum c / N."""
-    correct = np.array([np.sum(p == t) for p, t in zip(predicted, truth, strict=True)], float)
-    counts = np.array([t.size for t in truth], float)
+def clustered_standard_error(totals: np.ndarray, counts: np.ndarray) -> float:
+    """Standard error of the pooled ratio sum(totals) / sum(counts) over images, with images as
+    clusters (points of one image are not independent): sqrt(m / (m - 1) * sum_i (t_i - r n_i)^2)
+    / N for m images, total t_i (correct points, or a lead in correct points) of n_i points,
+    r = sum t / N."""
     images, total = counts.size, counts.sum()
     if images < 2 or total == 0:
         return 0.0
-    share = correct.sum() / total
-    return float(np.sqrt(images / (images - 1) * np.sum((correct - share * counts) ** 2)) / total)
+    ratio = totals.sum() / total
+    return float(np.sqrt(images / (images - 1) * np.sum((totals - ratio * counts) ** 2)) / total)
 
 
-def _candidate_classifier(
-    images, given, config, num_classes, encoder, device, classifier_points
-) -> SurveyClassifier | None:
-    """The ``survey`` candidate's classifier, fitted on the given points of the sampled images
-    and ``classifier_points`` (never on held-out points); None when not a candidate or the
-    points hold one class."""
+def _mean_given(groups: Sequence[np.ndarray]) -> float:
+    """Points per image given to propagation, averaged over each image's held-out groups."""
+    return float(np.mean([np.mean([np.sum(g != k) for k in np.unique(g)]) for g in groups]))
+
+
+def _split_classifiers(
+    images, points, splits, config, num_classes, encoder, device, classifier_points
+) -> list[dict[int, SurveyClassifier]] | None:
+    """For each split (a group per point of each image), the ``survey`` candidate's classifier
+    per held-out group, fitted on the sampled images' points outside that group and
+    ``classifier_points`` (never on the points it is scored on); None when ``survey`` is not a
+    candidate or some group's remaining points hold one class."""
     if "survey" not in config.auto.rules:
         return None
-    features, classes = point_features(images, given, config.engine, encoder, device)
+    features, classes = point_features(images, points, config.engine, encoder, device)
     if classifier_points is not None:
-        features = np.concatenate([features, classifier_points[0]])
-        classes = np.concatenate([classes, classifier_points[1]])
-    try:
-        return fit_survey_classifier(features, classes, num_classes)
-    except ValueError:
-        return None
+        extra_features, extra_classes = classifier_points
+    else:
+        extra_features, extra_classes = features[:0], classes[:0]
+    found = []
+    for groups in splits:
+        flat = np.concatenate(groups)
+        by_group = {}
+        for group in np.unique(flat):
+            keep = flat != group
+            try:
+                by_group[int(group)] = fit_survey_classifier(
+                    np.concatenate([features[keep], extra_features]),
+                    np.concatenate([classes[keep], extra_classes]),
+                    num_classes,
+                )
+            except ValueError:
+                return None
+        found.append(by_group)
+    return found
+
+
+def _out_of_fold(
+    images: Sequence[np.ndarray],
+    points: Sequence[Points],
+    groups: Sequence[np.ndarray],
+    candidates: Sequence[Candidate],
+    config: PropagationConfig,
+    encoder: nn.Module,
+    device: str | torch.device,
+    sources: Sequence[FullResolutionFeatures],
+    classifiers: dict[int, SurveyClassifier] | None,
+) -> dict[Candidate, list[np.ndarray]]:
+    """Each candidate's class at every point of every image [P_i], predicted with the point's
+    group held out and the image's other points given: one propagation per image, group and
+    conflict factor, which every rule of that factor re-labels."""
+    predicted = {c: [np.zeros(len(p), np.int64) for p in points] for c in candidates}
+    factors = dict.fromkeys(c.conflict_factor for c in candidates)
+    for i, (image, image_points, group) in enumerate(zip(images, points, groups, strict=True)):
+        for held_group in np.unique(group):
+            held = group == held_group
+            given = _subset(image_points, np.flatnonzero(~held))
+            out = _subset(image_points, np.flatnonzero(held))
+            classifier = None if classifiers is None else classifiers[int(held_group)]
+            for factor in factors:
+                same = [c for c in candidates if c.conflict_factor == factor]
+                found = _held_out_predictions(
+                    image, given, out, same, config, encoder, device, classifier, sources[i]
+                )
+                for candidate, values in found.items():
+                    predicted[candidate][i][held] = values
+    return predicted
 
 
 def _held_out_predictions(
@@ -332,12 +453,13 @@ def _held_out_predictions(
     encoder: nn.Module,
     device: str | torch.device,
     classifier: SurveyClassifier | None,
+    source: FullResolutionFeatures,
 ) -> dict[Candidate, np.ndarray]:
     """Each candidate's class at the ``held`` points [P], from one propagation of ``given``
-    (candidates of one conflict factor): every rule re-labels the same segments."""
+    (candidates of one conflict factor): every rule re-labels the same segments, reading the
+    image's features ``source`` (:func:`_full_resolution_features`, computed once per image)."""
     factor_config = Candidate("similarity", candidates[0].conflict_factor).apply(config)
     result = propagate(image, given, factor_config, device=device, encoder=encoder)
-    source = _full_resolution_features(image, config, encoder, device)
     members = factor_config.active_members
     flat = given.rows.astype(np.int64) * image.shape[1] + given.cols
     found = {}
