@@ -361,8 +361,9 @@ def run_auto(
     """``unlabelled_rule: auto`` with each fold as a survey: it chooses on held-out points of its
     own tiles' drawn points (never a dense mask), then propagates every tile with its choice.
     Beside each fold's masks the cache keeps the choice's estimate (``AUTO estimate``, keyed
-    ``fold<k>|draw``: estimated accuracy and class recall, the held-out accuracy it came
-    from, seconds, the chosen rule's index in ``RULES`` and factor)."""
+    ``fold<k>|draw``: estimated accuracy and class recall, the fair held-out accuracy it came
+    from, seconds, the chosen rule's index in ``RULES`` and factor, the estimate's standard
+    error, and the chosen setting's own held-out accuracy)."""
     base = PropagationConfig()
     config = base.model_copy(
         update={
@@ -411,6 +412,7 @@ def run_auto(
                         estimate.accuracy, estimate.class_recall, estimate.accuracy_given,
                         choice.seconds, list(RULES).index(choice.chosen.rule),
                         choice.chosen.conflict_factor, estimate.accuracy_se,
+                        estimate.accuracy_chosen,
                     ]),
                 )  # fmt: skip
                 cache.save()
@@ -424,7 +426,7 @@ def print_auto(cache: Cache, tiles: Sequence[Tile], folds: dict[str, int], count
     """Per count: auto's mIoU over all tiles, and per fold its estimated point accuracy (and
     class recall) against the pixel accuracy (and mean class recall) its masks measure on the
     dense masks (points are drawn uniformly over labelled pixels, so the two estimate one
-    number)."""
+    number); beside it, what the chosen setting's own held-out score would have claimed."""
     names = [t.name for t in tiles]
     print("plas auto: each fold a survey choosing on its own points")
     for count in counts:
@@ -433,7 +435,7 @@ def print_auto(cache: Cache, tiles: Sequence[Tile], folds: dict[str, int], count
             continue
         miou = [pooled_miou(cache, AUTO, count, names, d) for d in range(done)]
         estimates = cache.table(f"{AUTO} estimate", count)
-        errors, recall_errors, seconds, chosen, errors_se = [], [], [], [], []
+        errors, recall_errors, seconds, chosen, errors_se, own = [], [], [], [], [], []
         for fold in sorted(set(folds.values())):
             fold_tiles = [t.name for t in tiles if folds[t.photo] == fold]
             for d in range(done):
@@ -443,12 +445,14 @@ def print_auto(cache: Cache, tiles: Sequence[Tile], folds: dict[str, int], count
                 recall_errors.append(100 * (values[1] - measured.mpa))
                 seconds.append(values[3])
                 errors_se.append(100 * values[6])
+                own.append(100 * (values[7] - measured.pa))
                 chosen.append(f"{list(RULES)[int(values[4])]} f={values[5]:g}")
         print(
             f"  {count} points, {done} draws: mIoU {np.mean(miou):.1f} ±{np.std(miou):.1f}; "
-            f"estimate - measured accuracy {np.mean(errors):+.1f} (mean |error| "
+            f"estimate - measured accuracy {np.mean(errors):+.1f} ±{np.std(errors):.1f} (mean |error| "
             f"{np.mean(np.abs(errors)):.1f}, max {np.max(np.abs(errors)):.1f}, its standard "
-            f"error {np.mean(errors_se):.1f}), class recall "
+            f"error {np.mean(errors_se):.1f}; the chosen setting's own held-out score - measured "
+            f"{np.mean(own):+.1f}), class recall "
             f"{np.mean(recall_errors):+.1f} (mean |error| {np.mean(np.abs(recall_errors)):.1f}); "
             f"choice {np.mean(seconds):.0f} s per fold-survey; chose "
             + ", ".join(f"{c} x{chosen.count(c)}" for c in sorted(set(chosen)))
@@ -786,8 +790,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--skip-plas", action="store_true", help="baselines only")
     parser.add_argument(
         "--auto", action="store_true",
-        help="only PLAS auto (each fold a survey) and PLAS fixed on the same draws; with "
-        "--moorea: nearest, plas-ensemble and plas auto",
+        help="only PLAS auto (each fold a survey), PLAS fixed with each rule and nearest on the "
+        "same draws; with --moorea: nearest, plas-ensemble and plas auto",
     )  # fmt: skip
     parser.add_argument(
         "--auto-images", type=int, default=8, help="auto: AutoConfig.max_images per fold-survey"
@@ -840,7 +844,8 @@ def main(argv: list[str] | None = None) -> int:
         for count in [] if args.table_only else counts:  # a stopped run has whole counts
             run_auto(tiles, folds, [count], args.draws, cache, num_classes, log, args.auto_images)
             run_plas(tiles, [count], args.draws, [1.0], cache, num_classes, log, args.tune_below)
-        print_table(cache, tiles, folds, counts, args.draws, [1.0], [])
+            run_baselines(tiles, [count], args.draws, ["nearest"], cache, num_classes, log)
+        print_table(cache, tiles, folds, counts, args.draws, [1.0], ["nearest"])
         print_auto(cache, tiles, folds, counts, args.draws)
         return 0
     if not args.table_only:

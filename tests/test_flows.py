@@ -433,7 +433,7 @@ def test_auto_chooses_once_per_survey_records_it_and_a_grown_survey_chooses_agai
 
     catalog = write_catalog(tmp_path, suim_dir, n_images=3, points=24)
     text = catalog.read_text().replace(
-        "max_steps: 10}", "max_steps: 10, unlabelled_rule: auto}\n  auto: {max_images: 2}"
+        "max_steps: 10}", "max_steps: 10, unlabelled_rule: auto}\n  auto: {max_images: 2, folds: 2}"
     )
     catalog.write_text(text)
     ingest(catalog)
