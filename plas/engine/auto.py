@@ -35,6 +35,18 @@ of the fair score, with images as clusters.
 Cost: ``max_images`` x (``folds`` x len(conflict_factors) + 2) propagations per survey (80 at
 the defaults) plus one feature pass per image and the ``survey`` candidate's classifiers (one
 per fold and half).
+
+Measured (``bench/stage_one_cv.py --auto --points 10 --draws 3 --max-side 345``, EilatMixx, each
+of 3 photo folds a survey of about 16 tiles, one CPU thread on a shared 2-core machine): 209 s
+per survey at 10 points per image (the earlier quarter held out once: 72 s). Auto scored 32.6 +-
+1.2 mIoU, as ``similarity`` (32.6 +- 1.4; the earlier auto, best score on a quarter held out
+once, 28.2 +- 1.8);
+it switched in 2 of 9 surveys, both times to ``survey``. The estimate came out +6.8 +- 7.0
+points over the pixel accuracy measured on the dense masks (mean absolute error 7.2; before,
++9.2 and 12.3), with a standard error of 7.2 on 80 held-out points in 8 images: the fair score
+at the given density alone is +2.4 off (mean absolute error 4.4), and the density step, measured
+between 5 and 7.5 points per image on those 80 points, adds the rest. Per survey the estimate
+cannot be closer than its standard error; more sampled images would narrow it.
 """
 
 from __future__ import annotations
