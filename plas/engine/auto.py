@@ -239,7 +239,11 @@ def choose_settings(
     sources = [_full_resolution_features(image, config, encoder, device) for image in images]
     truth = [p.classes for p in points]
 
-    def out_of_fold(groups, chosen, split_classifiers):
+    def out_of_fold(
+        groups: list[np.ndarray],
+        chosen: list[Candidate],
+        split_classifiers: dict[int, SurveyClassifier] | None,
+    ) -> dict[Candidate, list[np.ndarray]]:
         return _out_of_fold(
             images, points, groups, chosen, config, encoder, device, sources, split_classifiers
         )
@@ -393,7 +397,14 @@ def _mean_given(groups: Sequence[np.ndarray]) -> float:
 
 
 def _split_classifiers(
-    images, points, splits, config, num_classes, encoder, device, classifier_points
+    images: Sequence[np.ndarray],
+    points: Sequence[Points],
+    splits: Sequence[Sequence[np.ndarray]],
+    config: PropagationConfig,
+    num_classes: int,
+    encoder: nn.Module,
+    device: str | torch.device,
+    classifier_points: tuple[np.ndarray, np.ndarray] | None,
 ) -> list[dict[int, SurveyClassifier]] | None:
     """For each split (a group per point of each image), the ``survey`` candidate's classifier
     per held-out group, fitted on the sampled images' points outside that group and
