@@ -456,7 +456,7 @@ def test_auto_chooses_once_per_survey_records_it_and_a_grown_survey_chooses_agai
 
     catalog = write_catalog(tmp_path, suim_dir, n_images=3, points=24)
     text = catalog.read_text().replace(
-        "max_steps: 10}", "max_steps: 10, unlabelled_rule: auto}\n  auto: {max_images: 2}"
+        "max_steps: 10}", "max_steps: 10, unlabelled_rule: auto}\n  auto: {max_images: 2, folds: 2}"
     )
     catalog.write_text(text)
     ingest(catalog)
@@ -477,6 +477,8 @@ def test_auto_chooses_once_per_survey_records_it_and_a_grown_survey_chooses_agai
     key = survey_points_key(AUTO_SETTINGS_KEY, survey_jobs(load_catalog(catalog), SURVEY))
     assert (estimate.rule, estimate.settings_key) == (chosen, key)
     assert estimate.estimated_accuracy == first.auto["estimate"]["accuracy"]
+    assert estimate.accuracy_chosen == first.auto["estimate"]["accuracy_chosen"]
+    assert first.auto["default_rule"] == "similarity"
     written = stored(catalog)
 
     second = propagate_survey(params)
