@@ -73,7 +73,12 @@ from plas.engine.features import (
 from plas.engine.grid import grid_for
 from plas.engine.pipeline import propagate
 from plas.engine.propagate import segment_classes
-from plas.engine.survey import MIN_POINTS, SurveyClassifier, fit_survey_classifier, point_features
+from plas.engine.survey import (
+    MIN_POINTS,
+    SurveyClassifier,
+    features_at_points,
+    fit_survey_classifier,
+)
 from plas.labels.points import Points
 from plas.metrics import confusion_matrix, scores
 from plas.seeds import derive_seed
@@ -223,8 +228,9 @@ def choose_settings(
         raise ValueError("auto needs sampled images with two points or more each")
     ranks = [point_ranks(p, i, auto.seed) for p, i in zip(points, image_ids, strict=True)]
     folds, halves = [r % auto.folds for r in ranks], [r % 2 for r in ranks]
+    sources = [_full_resolution_features(image, config, encoder, device) for image in images]
     classifiers = _split_classifiers(
-        images, points, (folds, halves), config, num_classes, encoder, device, classifier_points
+        sources, points, (folds, halves), config, num_classes, classifier_points
     )
     candidates = [
         Candidate(rule, factor)
@@ -236,7 +242,6 @@ def choose_settings(
         raise ValueError("no candidate left: 'survey' alone needs points of two classes")
     default = Candidate(auto.default_rule, auto.default_conflict_factor)
     default = default if default in candidates else candidates[0]
-    sources = [_full_resolution_features(image, config, encoder, device) for image in images]
     truth = [p.classes for p in points]
 
     def out_of_fold(
@@ -397,13 +402,11 @@ def _mean_given(groups: Sequence[np.ndarray]) -> float:
 
 
 def _split_classifiers(
-    images: Sequence[np.ndarray],
+    sources: Sequence[FullResolutionFeatures],
     points: Sequence[Points],
     splits: Sequence[Sequence[np.ndarray]],
     config: PropagationConfig,
     num_classes: int,
-    encoder: nn.Module,
-    device: str | torch.device,
     classifier_points: tuple[np.ndarray, np.ndarray] | None,
 ) -> list[dict[int, SurveyClassifier]] | None:
     """For each split (a group per point of each image), the ``survey`` candidate's classifier
@@ -412,7 +415,15 @@ def _split_classifiers(
     candidate or some group's remaining points hold one class."""
     if "survey" not in config.auto.rules:
         return None
-    features, classes = point_features(images, points, config.engine, encoder, device)
+    # The sampled images' features, already computed for the rules: a second encoder pass
+    # per image gave the same rows.
+    features = np.concatenate(
+        [
+            features_at_points(source.features, source.grid, (source.height, source.width), p)
+            for source, p in zip(sources, points, strict=True)
+        ]
+    ).astype(np.float32)
+    classes = np.concatenate([p.classes.astype(np.int64) for p in points])
     if classifier_points is not None:
         extra_features, extra_classes = classifier_points
     else:

@@ -28,7 +28,7 @@ from plas.engine.features import (
     resize_to_processing,
     scaled_point_index,
 )
-from plas.engine.grid import grid_for
+from plas.engine.grid import Grid, grid_for
 from plas.labels.points import Points
 
 MIN_POINTS = 2  # a classifier needs at least two labelled points of two classes
@@ -106,13 +106,21 @@ def point_features(
         pixels = resize_to_processing(pixels, (proc_height, proc_width))
         grid = grid_for(proc_height, proc_width, config.num_superpixels)
         features = encode(pixels, grid, fast, config)[0]  # [n, C_T]
-        index = scaled_point_index(image_points, (height, width), (proc_height, proc_width))
-        rows.append(features[torch.from_numpy(index).to(device)].cpu().numpy())
+        rows.append(features_at_points(features, grid, (height, width), image_points))
         classes.append(image_points.classes.astype(np.int64))
     channels = config.feature_channels - 5 if config.feature_mode == "ssn" else 3
     if not rows:
         return np.zeros((0, channels), np.float32), np.zeros(0, np.int64)
     return np.concatenate(rows).astype(np.float32), np.concatenate(classes)
+
+
+def features_at_points(
+    features: torch.Tensor, grid: Grid, image_size: tuple[int, int], points: Points
+) -> np.ndarray:
+    """The rows [P, C_T] of one image's features [h * w, C_T] (at ``grid``'s processing
+    resolution) at ``points``, given in the pixels of the ``image_size`` image."""
+    index = scaled_point_index(points, image_size, (grid.height, grid.width))
+    return features[torch.from_numpy(index).to(features.device)].cpu().numpy()
 
 
 def fit_survey_classifier(
