@@ -121,6 +121,22 @@ def test_encoder_handles_odd_sizes_and_bf16_stays_close_to_fp32():
         torch.testing.assert_close(folded(xylab), encoder(xylab), rtol=1e-4, atol=1e-5)
 
 
+def test_fast_copy_is_made_once_and_again_when_the_weights_change():
+    encoder = build_encoder(EngineConfig())
+    cpu = torch.device("cpu")
+    first = inference_encoder(encoder, "fp32", cpu)
+    assert inference_encoder(encoder, "fp32", cpu) is first  # not copied again for every image
+    xylab = torch.rand(1, 5, 24, 32)
+    before = first(xylab)
+    with torch.no_grad():  # as a training step or load_state_dict changes them: in place
+        encoder.conv1_bn_relu_layer.conv.weight.mul_(2.0)
+    second = inference_encoder(encoder, "fp32", cpu)
+    assert second is not first
+    with torch.inference_mode():
+        torch.testing.assert_close(second(xylab), encoder.eval()(xylab), rtol=1e-4, atol=1e-5)
+    assert not torch.allclose(second(xylab), before)
+
+
 def test_encoder_is_seeded():
     a = build_encoder(EngineConfig(seed=3)).state_dict()
     b = build_encoder(EngineConfig(seed=3)).state_dict()

@@ -8,6 +8,8 @@ encoder's channels_last layout), which is what the losses and the assignment ind
 from __future__ import annotations
 
 import copy
+import itertools
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -227,10 +229,36 @@ def _upsampled_rows(
     return up[:, :, top - offset : bottom - offset, :width]
 
 
+# encoder -> (what its fast copy was made from, the copy); see inference_encoder.
+_FAST_COPIES: weakref.WeakKeyDictionary[nn.Module, tuple[tuple, InferenceEncoder]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
 def inference_encoder(encoder: nn.Module, precision: str, device: torch.device) -> InferenceEncoder:
     """A fast copy for inference: batch norm folded into the convs, channels_last, and bf16
     weights when asked for and supported (under autocast the CPU spends most of its time
-    converting between dtypes). Any other module runs as given, under autocast for bf16."""
+    converting between dtypes). Any other module runs as given, under autocast for bf16.
+
+    The copy is kept while the encoder's weights stay the same tensors, unmodified: making it
+    took about 45 ms, which a worker paid for every image and ``auto`` for every propagation."""
+    made_from = (
+        precision,
+        str(device),
+        tuple(
+            (id(t), t.data_ptr(), t._version)
+            for t in itertools.chain(encoder.parameters(), encoder.buffers())
+        ),
+    )
+    cached = _FAST_COPIES.get(encoder)
+    if cached is not None and cached[0] == made_from:
+        return cached[1]
+    fast = _fast_copy(encoder, precision, device)
+    _FAST_COPIES[encoder] = (made_from, fast)
+    return fast
+
+
+def _fast_copy(encoder: nn.Module, precision: str, device: torch.device) -> InferenceEncoder:
     bf16 = precision == "bf16" and _bf16_supported(device)
     if not isinstance(encoder, SSNEncoder):
         return InferenceEncoder(encoder, torch.float32, autocast=bf16)
