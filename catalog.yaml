@@ -81,5 +81,5 @@ training:                        # Stage Two, DeepLabv3+
 compute:
   scheduler_address: null        # a running Dask scheduler, e.g. tcp://10.0.0.5:8786; null = local cluster
   n_workers: 2
-  batch_size: 4                  # images per propagation task
+  batch_size: 4                  # images per Dask task (the unit the workers share out)
   device: auto                   # cpu, cuda, cuda:N or auto

@@ -1,21 +1,25 @@
-"""`propagate_survey`: dense masks for every image of a survey, on Dask, cached per shard.
+"""`propagate_survey`: dense masks for every image of a survey, on Dask, cached per image.
 
 The cache is the mask store itself: every mask is stored under its key (image content hash,
 points, propagation config, code version), and the flow first reads the mask index once to find
-the images whose mask is missing or was computed for another key. Only those are sharded, one
-Prefect task per shard of ``compute.batch_size`` images and one Dask task per Prefect task, so
-an unchanged rerun runs no task at all, an interrupted run resumes image by image, and a grown
-archive computes only its new images. A worker checks each image's key again before computing
-it, for runs that overlap.
+the images whose mask is missing or was computed for another key. Only those are sharded. Each
+shard is one Prefect task, which hands its images to Dask in parts of ``compute.batch_size``
+(one Dask task each, shared out among the workers); a survey has at most ``SHARDS_PER_SLOT``
+shards per worker thread, so Prefect's cost per run does not grow with the survey. An unchanged
+rerun runs no task at all, an interrupted run resumes image by image, and a grown archive
+computes only its new images. A worker checks each image's key again before computing it, for
+runs that overlap.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections import Counter
 from typing import Any
 
 import numpy as np
+from distributed import wait
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import (
     create_progress_artifact,
@@ -61,6 +65,11 @@ from plas_flows.worker import (
 # not the thread pool, decides what runs when.
 SHARDS_IN_FLIGHT = 64
 
+# A Prefect task run costs about 0.2 s of CPU in the flow and Prefect's server (measured at
+# 1,000 images on 2 cores), taken from the workers' cores on a small machine: a survey is split
+# into at most this many shards per worker thread, whatever its size. Dask balances the parts.
+SHARDS_PER_SLOT = 8
+
 
 class PropagationSummary(BaseModel):
     """What a propagation run did, counted per image and per shard."""
@@ -86,15 +95,21 @@ class PropagationSummary(BaseModel):
     retry_jitter_factor=0.5,
 )
 def propagate_shard_task(
-    shard: Shard, index: int, resources: dict[str, float] | None
+    shard: Shard, index: int, part_size: int, resources: dict[str, float] | None
 ) -> list[ImageOutcome]:
-    """Run one shard on the Dask cluster and wait for its small list of outcomes."""
+    """Run one shard on the Dask cluster, ``part_size`` images per Dask task, and wait for its
+    small list of outcomes. Every part has finished or failed before this returns or raises, so
+    no part of this attempt still writes when a retry starts (one writer per image)."""
     client = runtime.active_client()
     if client is None:
         raise RuntimeError("propagate_shard_task needs plas_flows.runtime.dask_client() to be open")
-    # Dask reschedules the shard itself if its worker dies; the retry here covers the rest.
-    future = client.submit(propagate_shard, shard, resources=resources, pure=False, retries=1)
-    return future.result()
+    # Dask reschedules a part itself if its worker dies; the retry here covers the rest, and
+    # skips the images that the failed attempt stored.
+    futures = client.map(
+        propagate_shard, shard.parts(part_size), resources=resources, pure=False, retries=1
+    )
+    wait(futures)
+    return [outcome for part in client.gather(futures) for outcome in part]
 
 
 def _classifier_cache_key(context: Any, parameters: dict[str, Any]) -> str:
@@ -137,6 +152,13 @@ def choose_survey_settings_task(
         choose_survey_settings, [(jobs, config, num_classes, device)]
     )
     return choice
+
+
+def shard_size(images: int, part_size: int, slots: int) -> int:
+    """Images per shard: one part of ``part_size`` for a small survey, whole parts enough for at
+    most ``SHARDS_PER_SLOT`` shards per worker thread for a large one."""
+    parts = math.ceil(images / part_size)
+    return part_size * max(1, math.ceil(parts / (slots * SHARDS_PER_SLOT)))
 
 
 def make_shards(
@@ -185,7 +207,7 @@ def propagate(catalog: Catalog, params: PropagateParams) -> PropagationSummary:
     is not read again); the calling flow's task runner needs SHARDS_IN_FLIGHT threads."""
     logger = get_run_logger()
     started = time.perf_counter()
-    batch_size = params.batch_size or catalog.compute.batch_size
+    part_size = params.batch_size or catalog.compute.batch_size
     root = catalog.storage.root
     labelset = parquet.read_labelset(root, params.survey)
     config = catalog.propagation_for(params.survey, labelset)
@@ -214,8 +236,9 @@ def propagate(catalog: Catalog, params: PropagateParams) -> PropagationSummary:
             classifier = fit(jobs, config, len(labelset))
         MaskStore(root).prepare(params.survey, labelset)
         pending = jobs if params.refresh_cache else unstored_jobs(root, params.survey, jobs)
+        size = shard_size(len(pending), part_size, runtime.worker_slots())
         shards = make_shards(
-            catalog, params.survey, pending, batch_size, overwrite=params.refresh_cache,
+            catalog, params.survey, pending, size, overwrite=params.refresh_cache,
             survey_classifier=classifier, auto=choice,
         )  # fmt: skip
         progress = create_progress_artifact(
@@ -226,7 +249,7 @@ def propagate(catalog: Catalog, params: PropagateParams) -> PropagationSummary:
         register_encoder_plugin(client, shards, catalog.compute.device)
         resources = runtime.gpu_resources(client)
         futures = [
-            propagate_shard_task.submit(shard, index, resources)
+            propagate_shard_task.submit(shard, index, part_size, resources)
             for index, shard in enumerate(shards)
         ]
         for done, future in enumerate(as_completed(futures), start=1):

@@ -8,7 +8,7 @@ pixels and masks never pass through the flow process. Each worker builds the enc
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from distributed import WorkerPlugin, get_worker
@@ -38,6 +38,13 @@ class Shard:
     plugin_name: str = ""
     overwrite: bool = False  # recompute images even where the store has them under their key
     survey_classifier: SurveyClassifier | None = None  # the 'survey' unlabelled rule's
+
+    def parts(self, size: int) -> list[Shard]:
+        """This shard as shards of at most ``size`` jobs, one Dask task each."""
+        return [
+            replace(self, jobs=self.jobs[start : start + size])
+            for start in range(0, len(self.jobs), size)
+        ]
 
 
 def plugin_name(engine: EngineConfig) -> str:

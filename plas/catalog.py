@@ -275,7 +275,12 @@ class ComputeConfig(Strict):
     n_workers: int | None = Field(
         None, ge=1, description="local cluster workers; None = Dask's choice"
     )
-    batch_size: int = Field(4, ge=1, description="images per propagation task")
+    batch_size: int = Field(
+        4,
+        ge=1,
+        description="images per Dask task, the unit the workers share out (a large survey's "
+        "Prefect task runs several)",
+    )
     device: str = Field("auto", description="'cpu', 'cuda', 'cuda:N' or 'auto'")
 
 

@@ -25,9 +25,10 @@ from distributed import Client
 from plas.catalog import load_catalog
 from plas.store import parquet
 from plas.store.masks import MaskStore
+from plas_flows import propagate as propagate_module
 from plas_flows import runtime
 from plas_flows.params import PropagateParams
-from plas_flows.propagate import propagate_survey
+from plas_flows.propagate import SHARDS_PER_SLOT, propagate_survey, shard_size
 from support.suim import SUIM_CODES, SURVEY, add_images, ingest, stored, suim_names, write_catalog
 
 REPO = Path(__file__).resolve().parents[1]
@@ -92,9 +93,25 @@ def test_second_run_is_all_cache_hits_and_growth_recomputes_only_new(
     assert_one_intact_mask_per_image(catalog)
 
 
-def test_killed_dask_worker_mid_propagation(tmp_path, suim_dir, prefect_api, scheduler):
+def test_shards_grow_with_the_survey_in_whole_parts_and_stay_few():
+    assert shard_size(3, part_size=4, slots=2) == 4  # a small survey: one part per shard
+    assert shard_size(64, part_size=4, slots=2) == 4  # 16 parts: one shard per part still
+    assert shard_size(1000, part_size=4, slots=2) == 64  # 250 parts: 16 shards of 16 parts
+    for images in (1, 17, 999, 1000, 12345):
+        for slots in (1, 2, 7):
+            size = shard_size(images, part_size=3, slots=slots)
+            assert size % 3 == 0
+            assert -(-images // size) <= max(1, slots * SHARDS_PER_SLOT)
+
+
+def test_killed_dask_worker_mid_propagation(
+    tmp_path, suim_dir, prefect_api, scheduler, monkeypatch
+):
     catalog = write_catalog(tmp_path, suim_dir, n_images=4)
     ingest(catalog)
+    # One shard per worker thread: each Prefect task sends two one-image parts to Dask, and a
+    # worker killed under one part must not lose or duplicate either.
+    monkeypatch.setattr(propagate_module, "SHARDS_PER_SLOT", 1)
     killed: list[int] = []
 
     def kill_a_busy_worker() -> None:
@@ -116,7 +133,7 @@ def test_killed_dask_worker_mid_propagation(tmp_path, suim_dir, prefect_api, sch
     summary = propagate_survey(PropagateParams(catalog=str(catalog), survey=SURVEY, batch_size=1))
     killer.join(timeout=5)
     assert killed, "no worker was busy with propagation to kill"
-    assert summary.images == 4 and summary.quarantined == 0
+    assert summary.images == 4 and summary.quarantined == 0 and summary.shards == 2
     assert summary.computed + summary.already_stored == 4
     assert_one_intact_mask_per_image(catalog)
 
@@ -135,7 +152,8 @@ def wait_until_idle(client: Client, timeout_s: float = 120) -> None:
 INTERRUPTED_RUN = """
 import sys
 from plas_flows.params import PropagateParams
-from plas_flows.propagate import propagate_survey
+from plas_flows import propagate as propagate_module
+from plas_flows.propagate import SHARDS_PER_SLOT, propagate_survey, shard_size
 propagate_survey(PropagateParams(catalog=sys.argv[1], survey=sys.argv[2], batch_size=1))
 """
 
