@@ -146,7 +146,7 @@ def peak_rss_mb() -> float:
 
 
 def run_pipeline(catalog: Path) -> tuple[float, Any, float, dict[str, float]]:
-    """(wall seconds, the propagation summary, peak RSS MB, CPU seconds by process role) of one
+    """(wall seconds, the run's summary, peak RSS MB, CPU seconds by process role) of one
     `plas run --no-train`."""
     from plas_flows.params import ReprocessParams
     from plas_flows.reprocess import reprocess_archive
@@ -158,7 +158,7 @@ def run_pipeline(catalog: Path) -> tuple[float, Any, float, dict[str, float]]:
     wall = time.perf_counter() - started
     after = cpu_seconds()
     used = {role: after[role] - before[role] for role in before}
-    return wall, result.propagation[SURVEY], peak_rss_mb(), used
+    return wall, result, peak_rss_mb(), used
 
 
 def check_complete(catalog: Path, images: int) -> None:
@@ -258,23 +258,26 @@ def main() -> None:
         for size in sizes:
             survey = subset(archive, work / f"survey-{size}", size)
             catalog = write_catalog(survey, work / f"root-{size}", args.workers)
-            wall, summary, rss, cpu = run_pipeline(catalog)
+            wall, result, rss, cpu = run_pipeline(catalog)
+            summary = result.propagation[SURVEY]
+            stages = (result.ingest[SURVEY].seconds, summary.seconds)
             workers_rss = worker_rss_mb()
             check_complete(catalog, size)
             rerun, again, _, _ = run_pipeline(catalog)
-            assert again.computed == 0, again
+            assert again.propagation[SURVEY].computed == 0, again
             grown_wall = grown_computed = None
             if size == sizes[-1]:
                 survey = subset(archive, survey, grown)  # the same folder, 10 % more images
                 grown_wall, bigger, _, _ = run_pipeline(catalog)
-                grown_computed = bigger.computed
+                grown_computed = bigger.propagation[SURVEY].computed
                 check_complete(catalog, grown)
             engine_workers = summary.engine_seconds_per_image
             engine_seconds = engine_workers * summary.computed
             overhead = (wall * args.workers - engine_seconds) / engine_seconds
             orchestration = 100 * (cpu["flow"] + cpu["server"]) / wall
-            rows.append((size, wall, engine_workers, overhead, rss, rerun, grown_wall,
-                         grown_computed, orchestration, cpu["workers"] / size, workers_rss))  # fmt: skip
+            rows.append((size, wall, *stages, summary.shards, engine_workers, overhead, rss, rerun,
+                         grown_wall, grown_computed, orchestration, cpu["workers"] / size,
+                         workers_rss))  # fmt: skip
             print(f"{size} images done: {wall:.1f} s", flush=True)
         del os.environ[runtime.SCHEDULER_ENV]
     alone_after = engine_alone(archive, args.engine_images)
@@ -287,19 +290,22 @@ def main() -> None:
           f"({side_by_side / alone_after:.2f}x); Dask workers' RSS after the warm-up run: "
           f"{warm_rss:.0f} MB")  # fmt: skip
     print(
-        "| images | wall s | wall s/image | target (engine alone / workers) | engine s/image "
+        "| images | wall s | ingest s | propagation s | Prefect tasks | wall s/image | "
+        "target (engine alone / workers) | engine s/image "
         "in workers | vs alone | overhead % | flow peak RSS MB | rerun wall s | "
         "grown +10 % wall s (computed) | flow + server CPU, % of a core | worker CPU s/image | "
         "worker RSS MB |"
     )
     print(
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | ---: | ---: | ---: |"
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- "
+        "| ---: | ---: | ---: |"
     )
-    for (size, wall, on_workers, overhead, rss, rerun, grown_wall, computed, orchestration,
-         worker_cpu, workers_rss) in rows:  # fmt: skip
+    for (size, wall, ingest, propagation, tasks, on_workers, overhead, rss, rerun, grown_wall,
+         computed, orchestration, worker_cpu, workers_rss) in rows:  # fmt: skip
         grown_text = "" if grown_wall is None else f"{grown_wall:.1f} ({computed})"
         print(
-            f"| {size} | {wall:.1f} | {wall / size:.3f} | {alone / args.workers:.3f} | "
+            f"| {size} | {wall:.1f} | {ingest:.1f} | {propagation:.1f} | {tasks} | "
+            f"{wall / size:.3f} | {alone / args.workers:.3f} | "
             f"{on_workers:.3f} | {on_workers / alone:.2f}x | {100 * overhead:.1f} | {rss:.0f} | "
             f"{rerun:.1f} | {grown_text} | {orchestration:.1f} | {worker_cpu:.3f} | "
             f"{workers_rss:.0f} |"
