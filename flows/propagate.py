@@ -65,7 +65,7 @@ from plas_flows.worker import (
 # not the thread pool, decides what runs when.
 SHARDS_IN_FLIGHT = 64
 
-# A Prefect task run costs about 0.2 s of CPU in the flow and Prefect's server (measured at
+# A Prefect task run costs about 0.3 s of CPU in the flow and Prefect's server (measured at
 # 1,000 images on 2 cores), taken from the workers' cores on a small machine: a survey is split
 # into at most this many shards per worker thread, whatever its size. Dask balances the parts.
 SHARDS_PER_SLOT = 8
