@@ -17,8 +17,9 @@ Stage Two trains at (``--scale 0.25``), about 9 s a tile on 2 shared cores (690:
 masks are cached under ``--out`` keyed by the Stage One code and settings only, so a rerun after
 a Stage Two change trains only. Every row
 is trained with each of ``--seeds`` (a training seed: init of the decoder, crops, order) in a
-child process of its own, which reports its peak resident memory; the table gives the mean over
-seeds and, in brackets, the lowest and highest. The last epoch's model is scored, so nothing is
+child process of its own, which reports its peak resident memory and its CPU seconds per epoch
+(on a shared or paused machine the wall seconds per epoch say little); the table gives the mean
+over seeds and, in brackets, the lowest and highest. The last epoch's model is scored, so nothing is
 selected on the reported photos. It is also scored on the dense masks of the photos it trained
 on: whether it fits them tells under-fitting from a gap between photos.
 
@@ -280,7 +281,12 @@ def run_child(args: argparse.Namespace, name: str, seed: int, fold: int) -> dict
     data = SegmentationData(
         train, validation, class_names, {"dataset": "EilatMixx", "labels": row.labels}
     )
+    # CPU seconds as well as wall seconds: on a shared (or paused) machine only the first says
+    # what an epoch costs.
+    cpu_started = time.process_time()
     result = train_segmenter(data, train_config(args, row, seed), run_dir, resume=args.resume)
+    cpu_seconds = time.process_time() - cpu_started
+    trained = len(result.history) - result.resumed_from_epoch
     evaluation = evaluate_segmenter(
         result.last_checkpoint, validation, out_dir=run_dir / "evaluation", device=args.device
     )
@@ -297,6 +303,8 @@ def run_child(args: argparse.Namespace, name: str, seed: int, fold: int) -> dict
         "per_class_iou": evaluation.summary()["per_class_iou"],
         "train": fit.scores.as_percent(),
         "seconds_per_epoch": float(np.mean([r.seconds for r in result.history])),
+        # Over the epochs this call trained (a resumed run: those after its checkpoint).
+        "cpu_seconds_per_epoch": cpu_seconds / trained if trained else None,
         "curve": [100 * r.miou for r in result.history],
         "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
@@ -389,9 +397,9 @@ def print_table(args: argparse.Namespace, results: dict[str, list[dict]], tiles:
     )
     print(
         "| row | labels, encoder init | PA | mPA | mIoU | mIoU / (a) | training photos' mIoU "
-        "| s/epoch | peak MiB |"
+        "| s/epoch | CPU s/epoch | peak MiB |"
     )
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     dense = np.mean([r["mIoU"] for r in results["a"]]) if "a" in results else None
     for name, runs in results.items():
         miou = [r["mIoU"] for r in runs]
@@ -401,6 +409,7 @@ def print_table(args: argparse.Namespace, results: dict[str, list[dict]], tiles:
             f"| {spread([r['mPA'] for r in runs])} | {spread(miou)} | {ratio} "
             f"| {spread([r['train']['mIoU'] for r in runs])} "
             f"| {np.mean([r['seconds_per_epoch'] for r in runs]):.1f} "
+            f"| {cpu_per_epoch(runs)} "
             f"| {max(r['peak_mib'] for r in runs):.0f} |"
         )
     print("\nvalidation mIoU by epoch, mean over seeds (the learning curve):")
@@ -408,6 +417,12 @@ def print_table(args: argparse.Namespace, results: dict[str, list[dict]], tiles:
         curve = np.mean([r["curve"] for r in runs], axis=0)
         print(f"  {name}: " + " ".join(f"{v:.1f}" for v in curve))
     print("paper: mIoU ratio PLAS / dense 94 % (UCSD Mosaics); Eilat PLAS masks mIoU 58.33")
+
+
+def cpu_per_epoch(runs: list[dict]) -> str:
+    """Mean CPU seconds per epoch over the runs that measured it (older results did not)."""
+    measured = [r["cpu_seconds_per_epoch"] for r in runs if r.get("cpu_seconds_per_epoch")]
+    return f"{np.mean(measured):.1f}" if measured else "-"
 
 
 def print_folds(args: argparse.Namespace, name: str, runs: list[dict]) -> None:
