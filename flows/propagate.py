@@ -177,19 +177,17 @@ def make_shards(
     if auto is not None:
         config = auto.chosen.apply(config)
     attrs = mask_attributes(config, labelset, auto)
-    return [
-        Shard(
-            survey=survey,
-            store_root=root,
-            config=config,
-            jobs=tuple(jobs[start : start + batch_size]),
-            mask_attrs=attrs,
-            plugin_name=plugin_name(config.engine),
-            overwrite=overwrite,
-            survey_classifier=survey_classifier,
-        )
-        for start in range(0, len(jobs), batch_size)
-    ]
+    survey_shard = Shard(
+        survey=survey,
+        store_root=root,
+        config=config,
+        jobs=tuple(jobs),
+        mask_attrs=attrs,
+        plugin_name=plugin_name(config.engine),
+        overwrite=overwrite,
+        survey_classifier=survey_classifier,
+    )
+    return survey_shard.parts(batch_size)
 
 
 @flow(
