@@ -3,9 +3,10 @@
 Each tile is downscaled (half resolution, 690x460, by default; masks with NEAREST), 300 points are
 sampled from its mask exactly as ``plas sample-points --seed 0`` would, each method propagates
 them, and PA / mPA / mIoU come from one confusion matrix pooled over all tiles. s/image is the
-wall time of the engine calls divided by the number of images (cpu s/image: the process's CPU
-time, all threads, which stays readable when other jobs share the machine); the encoder is built
-once per method and one warm-up image runs first, neither timed (as a long-running worker would).
+wall time of one engine call on all the tiles divided by their number (on a CPU the engine runs
+one image per torch thread at once; cpu s/image: the process's CPU time, all threads, which stays
+readable when other jobs share the machine); the encoder is built once per method and one
+warm-up image runs first, neither timed (as a long-running worker would).
 
     python bench/stage_one.py                   # all methods, 47 tiles, 690x460
     python bench/stage_one.py --limit 2         # smoke test
@@ -123,31 +124,26 @@ def run_method(config: PropagationConfig, tiles: list[Tile], device: str, batch:
     """Wall, CPU and system seconds and page faults per image, and the masks of one method."""
     encoder = build_encoder(config.engine, device)
     propagate(tiles[0].image, tiles[0].points, config, device=device, encoder=encoder)
-    elapsed = cpu = system = faults = features = total = 0.0
-    masks = []
-    for start in range(0, len(tiles), batch):
-        chunk = tiles[start : start + batch]
-        _synchronise(device)
-        usage = resource.getrusage(resource.RUSAGE_SELF)
-        began, began_cpu = time.perf_counter(), time.process_time()
-        results = propagate(
-            [tile.image for tile in chunk],
-            [tile.points for tile in chunk],
-            config,
-            device=device,
-            encoder=encoder,
-            batch_size=batch,
-        )
-        _synchronise(device)
-        elapsed += time.perf_counter() - began
-        cpu += time.process_time() - began_cpu
-        end = resource.getrusage(resource.RUSAGE_SELF)
-        system += end.ru_stime - usage.ru_stime
-        faults += end.ru_minflt - usage.ru_minflt
-        for result in results:
-            masks.append(result.mask)
-            features += result.timings["features"]
-            total += result.timings["total"]
+    _synchronise(device)
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    began, began_cpu = time.perf_counter(), time.process_time()
+    results = propagate(
+        [tile.image for tile in tiles],
+        [tile.points for tile in tiles],
+        config,
+        device=device,
+        encoder=encoder,
+        batch_size=batch,
+    )
+    _synchronise(device)
+    elapsed = time.perf_counter() - began
+    cpu = time.process_time() - began_cpu
+    end = resource.getrusage(resource.RUSAGE_SELF)
+    system = end.ru_stime - usage.ru_stime
+    faults = end.ru_minflt - usage.ru_minflt
+    masks = [result.mask for result in results]
+    features = sum(result.timings["features"] for result in results)
+    total = sum(result.timings["total"] for result in results)
     n = len(tiles)
     return Measured(elapsed / n, cpu / n, system / n, faults / n, features / total, masks)
 

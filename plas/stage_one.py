@@ -337,9 +337,11 @@ def propagate_jobs(
     survey_classifier: SurveyClassifier | None = None,
 ) -> list[ImageOutcome]:
     """Propagate and write every job not already in ``sink``, ``batch_size`` images per engine
-    call (default: the engine's for the device); one outcome per job. Unreadable images and images the engine refuses are outcomes
-    (status "quarantined", with the reason), never exceptions. ``survey_classifier``: see
-    :func:`fit_jobs_classifier` (the ``survey`` unlabelled rule needs it)."""
+    pass (default: the engine's for the device), with as many passes per call as the engine
+    runs at once (:func:`~plas.engine.pipeline.images_in_flight`); one outcome per job.
+    Unreadable images and images the engine refuses are outcomes (status "quarantined", with
+    the reason), never exceptions. ``survey_classifier``: see :func:`fit_jobs_classifier` (the
+    ``survey`` unlabelled rule needs it)."""
     from plas.images import ImageError, read_image
 
     outcomes: list[ImageOutcome] = []
@@ -357,10 +359,11 @@ def propagate_jobs(
             record(ImageOutcome(job.image_id, job.name, "no_points"))
         else:
             pending.append(job)
-    from plas.engine.pipeline import default_batch_size
+    from plas.engine.pipeline import default_batch_size, images_in_flight
 
-    engine = _Engine(config, encoder, device, survey_classifier)
-    per_call = batch_size or default_batch_size(device)
+    batch_size = batch_size or default_batch_size(device)
+    engine = _Engine(config, encoder, device, survey_classifier, batch_size)
+    per_call = batch_size * images_in_flight(device)
     for start in range(0, len(pending), per_call):
         loaded = []
         for job in pending[start : start + per_call]:
@@ -385,6 +388,7 @@ class _Engine:
     encoder: Any
     device: str
     survey_classifier: SurveyClassifier | None
+    batch_size: int
 
 
 def _propagate_isolating(loaded, sink, engine: _Engine) -> list[ImageOutcome]:
@@ -404,7 +408,7 @@ def _propagate_and_write(loaded, sink, engine: _Engine) -> list[ImageOutcome]:
     started = time.perf_counter()
     results = propagate_halving_on_oom(
         [image for _, image in loaded], [job.points for job, _ in loaded], engine.config,
-        engine.encoder, engine.device, engine.survey_classifier,
+        engine.encoder, engine.device, engine.batch_size, engine.survey_classifier,
     )  # fmt: skip
     seconds = (time.perf_counter() - started) / len(loaded)
     outcomes = []
@@ -420,15 +424,16 @@ def propagate_halving_on_oom(
     config: PropagationConfig,
     encoder: Any,
     device: str,
+    batch_size: int,
     survey_classifier: SurveyClassifier | None = None,
 ) -> list[PropagationResult]:
-    """The engine over all ``images``; on CUDA out-of-memory again with half the batch, until
-    one image at a time does not fit (then the error is raised: a retry may find more memory)."""
+    """The engine over all ``images``, ``batch_size`` per pass; on CUDA out-of-memory again with
+    half the batch, until one image at a time does not fit (then the error is raised: a retry
+    may find more memory)."""
     import torch
 
     from plas.engine.pipeline import propagate
 
-    batch_size = len(images)
     while True:
         try:
             return propagate(images, points, config, device=device, encoder=encoder,

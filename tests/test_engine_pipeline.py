@@ -80,6 +80,50 @@ def test_same_seed_same_output_and_batch_equals_sequential(encoder):
         np.testing.assert_array_equal(a.segments, c.segments)
 
 
+def test_two_torch_threads_run_two_images_at_once_with_the_masks_of_one_at_a_time(
+    encoder, monkeypatch
+):
+    """On a CPU with two torch threads the engine runs two images at once, each on one thread
+    of its own: same masks as one image at a time, and the caller's thread count is kept, also
+    for threads started afterwards (a new thread starts with the last count set anywhere)."""
+    import threading
+
+    from plas.engine import pipeline
+
+    config = PropagationConfig(engine=QUICK)
+    truths = [regions(40, 60), regions(40, 60)[:, ::-1].copy(), regions(30, 40), regions(40, 60)]
+    images = [synthetic(truth, seed) for seed, truth in enumerate(truths)]
+    points = [sampled(truth, 20, seed) for seed, truth in enumerate(truths)]
+    alone = [
+        plas.propagate(i, p, config, encoder=encoder) for i, p in zip(images, points, strict=True)
+    ]
+    ran_on: list[tuple[int, int]] = []
+    one_batch = pipeline._propagate_batch
+
+    def watched(*args, **kwargs):
+        ran_on.append((threading.get_ident(), torch.get_num_threads()))
+        return one_batch(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "_propagate_batch", watched)
+    torch.set_num_threads(2)
+    try:
+        together = plas.propagate(images, points, config, encoder=encoder)
+        assert torch.get_num_threads() == 2
+        started_later: list[int] = []
+        later = threading.Thread(target=lambda: started_later.append(torch.get_num_threads()))
+        later.start()
+        later.join()
+        assert started_later == [2]
+    finally:
+        torch.set_num_threads(1)
+    assert len(ran_on) == 4 and {threads for _, threads in ran_on} == {1}
+    assert len({thread for thread, _ in ran_on}) == 2
+    assert threading.get_ident() not in {thread for thread, _ in ran_on}
+    for a, b in zip(together, alone, strict=True):
+        np.testing.assert_array_equal(a.mask, b.mask)
+        np.testing.assert_array_equal(a.segments, b.segments)
+
+
 def test_images_of_one_batch_draw_their_own_pixels(encoder):
     """Two identical images with the same points give identical superpixels; a different image
     of the same size draws another pixel sequence (its seed comes from its pixels)."""

@@ -68,7 +68,7 @@ def _register_propagate(subparsers: argparse._SubParsersAction) -> None:
         "--max-side", type=int, help="optimise superpixels on an image downscaled to this side"
     )
     parser.add_argument(
-        "--batch", type=int, help="images per engine call (default: 1 on a CPU, 8 on a GPU)"
+        "--batch", type=int, help="images per engine pass (default: 1 on a CPU, 8 on a GPU)"
     )
     parser.add_argument(
         "--weights", help="encoder state dict, a path or a URL (default: seeded random)"

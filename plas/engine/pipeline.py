@@ -48,7 +48,7 @@ CUDA_BATCH_SIZE = 8
 
 
 def default_batch_size(device: str | torch.device) -> int:
-    """Images per engine call when the caller does not say: one on a CPU, where a batch only
+    """Images per engine pass when the caller does not say: one on a CPU, where a batch only
     adds memory traffic (EilatMixx 690x460, ensemble, one thread on a Skylake Xeon: 4.84 s/image
     at batch 1, 5.76 at batch 4, same masks), and ``CUDA_BATCH_SIZE`` on a GPU."""
     return CUDA_BATCH_SIZE if torch.device(device).type == "cuda" else 1
@@ -103,22 +103,55 @@ def propagate(
     by_size: dict[tuple[int, int], list[int]] = defaultdict(list)
     for index, image in enumerate(image_list):
         by_size[image.shape[:2]].append(index)
+    batches = [
+        indices[start : start + batch_size]
+        for indices in by_size.values()
+        for start in range(0, len(indices), batch_size)
+    ]
+
+    def run(batch: list[int]) -> list[PropagationResult]:
+        return _propagate_batch(
+            [image_list[i] for i in batch],
+            [point_list[i] for i in batch],
+            config,
+            fast,
+            device,
+            survey_classifier,
+        )
+
     results: list[PropagationResult | None] = [None] * len(image_list)
     with cuda_precision(device):
-        for indices in by_size.values():
-            for start in range(0, len(indices), batch_size):
-                batch = indices[start : start + batch_size]
-                outputs = _propagate_batch(
-                    [image_list[i] for i in batch],
-                    [point_list[i] for i in batch],
-                    config,
-                    fast,
-                    device,
-                    survey_classifier,
-                )
-                for i, output in zip(batch, outputs, strict=True):
-                    results[i] = output
+        for batch, outputs in zip(batches, _map_batches(run, batches, device), strict=True):
+            for i, output in zip(batch, outputs, strict=True):
+                results[i] = output
     return results[0] if single else results  # type: ignore[return-value]
+
+
+def images_in_flight(device: str | torch.device) -> int:
+    """Batches the engine runs at once: on a CPU one per torch thread, each on one thread of
+    its own, because the engine's many small operations do not scale across threads (EilatMixx
+    690x460, ensemble, 2 threads on an AMD EPYC: 2.03 s/image on one image at a time against
+    1.69 at one thread, while two images at once on one thread each take 1.14); on a GPU one."""
+    return torch.get_num_threads() if torch.device(device).type == "cpu" else 1
+
+
+def _map_batches(
+    run: Callable[[list[int]], list[PropagationResult]],
+    batches: list[list[int]],
+    device: torch.device,
+) -> list[list[PropagationResult]]:
+    """``run`` over the batches, :func:`images_in_flight` at a time. torch's thread count is
+    per OS thread, and a new thread starts with the last count set anywhere, so the count this
+    thread had is set again afterwards."""
+    threads = min(images_in_flight(device), len(batches))
+    if threads <= 1:
+        return [run(batch) for batch in batches]
+    own_threads = torch.get_num_threads()
+    try:
+        with ThreadPoolExecutor(threads, initializer=torch.set_num_threads, initargs=(1,)) as pool:
+            return list(pool.map(run, batches))
+    finally:
+        torch.set_num_threads(own_threads)
 
 
 def _validate(index: int, image: object, points: object) -> None:
