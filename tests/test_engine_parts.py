@@ -491,4 +491,7 @@ def test_banded_last_stage_equals_the_whole_encoder(shape):
         whole = fast.module(xylab)
         for band_rows in (1, 3, 8, 1000):
             banded = banded_ssn_forward(fast.module, xylab, band_rows)
+            assert banded.is_contiguous(memory_format=torch.channels_last)
             torch.testing.assert_close(banded, whole, rtol=1e-5, atol=1e-6)
+        half = banded_ssn_forward(fast.module.to(torch.bfloat16), xylab.to(torch.bfloat16), 8)
+    assert half.dtype == torch.float32  # converted band by band, not in one more full copy

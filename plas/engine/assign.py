@@ -14,8 +14,11 @@ from skimage.measure import label as label_components
 from plas.engine.features import FullResolutionFeatures
 from plas.engine.superpixels import feature_scale
 
-TILE = 32  # pixels per side of a block that shares one candidate list
-CANDIDATES = 32  # centres scored per block, nearest first in X, Y
+# Pixels per side of a block that shares one candidate list, and centres scored per block,
+# nearest first in X, Y. The result is the full argmax whatever they are; 16 and 16 took
+# 0.175 s/image where 32 and 32 took 0.216 (EilatMixx 690x460, ensemble, one thread, AMD EPYC).
+TILE = 16
+CANDIDATES = 16
 CERTIFICATE_MARGIN = 1e-2  # float32 slack before a pixel is re-scored against every centre
 
 

@@ -182,8 +182,10 @@ class InferenceEncoder:
 
 
 def banded_ssn_forward(encoder: SSNEncoder, xylab: torch.Tensor, band_rows: int) -> torch.Tensor:
-    """``encoder(xylab)``, with the last stage (both upsamplings, the 197-channel concatenation
-    and conv7) computed ``band_rows`` rows at a time into one output, channels_last.
+    """``encoder(xylab)`` as float32, with the last stage (both upsamplings, the 197-channel
+    concatenation and conv7) computed ``band_rows`` rows at a time into one float32
+    channels_last output: a bf16 band is converted as it is copied in, where converting the
+    whole output afterwards cost another full-size copy (about 50 ms per 690x460 image).
 
     That stage allocated about 530 MB per 690x460 image, which the allocator maps fresh and the
     kernel faults in page by page (about 130,000 faults and a fifth of the engine's time in
@@ -198,8 +200,9 @@ def banded_ssn_forward(encoder: SSNEncoder, xylab: torch.Tensor, band_rows: int)
     conv6 = encoder.conv6_bn_relu_layer(encoder.pool_conv5_bn_relu_layer(conv4))
     last = encoder.conv7_relu_layer
     out = torch.empty(
-        batch, last.conv.out_channels, height, width, dtype=xylab.dtype, device=xylab.device
-    ).contiguous(memory_format=torch.channels_last)
+        batch, last.conv.out_channels, height, width, device=xylab.device,
+        memory_format=torch.channels_last,
+    )  # fmt: skip
     for top in range(0, height, band_rows):
         bottom = min(top + band_rows, height)
         low, high = max(top - 1, 0), min(bottom + 1, height)  # the conv's one-row halo
