@@ -102,8 +102,10 @@ def dask_client(
     if plan.kind == "address":
         client = Client(plan.address)
     elif plan.kind == "local-cuda":
+        import dask
         from dask_cuda import LocalCUDACluster
 
+        dask.config.set(NANNY_SETTINGS)
         cluster = LocalCUDACluster(
             n_workers=plan.n_workers, resources={GPU_RESOURCE: 1}, dashboard_address=None
         )
@@ -133,6 +135,15 @@ LOCAL_CLUSTER_SETTINGS = {
 }
 
 
+# Dask's nannies start every worker with MALLOC_TRIM_THRESHOLD_=65536, so that a worker hands
+# freed memory back to the OS at once. Setting it also fixes glibc's mmap threshold at 128 KB:
+# every large tensor the engine frees is unmapped, and faulted in again page by page at its next
+# use. In such a worker the engine took 1.00 s per demo image against 0.63 (one thread, AMD
+# EPYC; 100,000 page faults per image against a few thousand). Unset, glibc's own adaptive
+# thresholds apply, as in any other process. Every nanny this project starts gets this setting.
+NANNY_SETTINGS = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+
+
 def local_cluster(n_workers: int, threads_per_worker: int = 1) -> Any:
     """A ``LocalCluster`` of worker processes on this machine, each worker's torch and BLAS
     threads sized so that the workers do not oversubscribe the CPUs."""
@@ -143,7 +154,7 @@ def local_cluster(n_workers: int, threads_per_worker: int = 1) -> Any:
     # Set for this process, not for a ``with`` block: a nanny hands its worker a shallow copy of
     # this process's configuration, so a worker it restarts after a crash would get the
     # defaults back once a block had ended. Only Dask servers started here read these keys.
-    dask.config.set(LOCAL_CLUSTER_SETTINGS)
+    dask.config.set({**LOCAL_CLUSTER_SETTINGS, **NANNY_SETTINGS})
     return LocalCluster(
         n_workers=n_workers,
         threads_per_worker=threads_per_worker,

@@ -7,6 +7,7 @@ pixels and masks never pass through the flow process. Each worker builds the enc
 
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -73,6 +74,14 @@ class EncoderPlugin(WorkerPlugin):
         else:
             self.device = self.requested_device
         self.encoder = build_encoder(self.engine, self.device)
+        if os.environ.get("MALLOC_TRIM_THRESHOLD_"):
+            logging.getLogger(__name__).warning(
+                "MALLOC_TRIM_THRESHOLD_=%s in this worker's environment (Dask's nannies set it "
+                "unless told otherwise) makes the CPU engine about 1.6x slower; set the Dask "
+                "config distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_ to null where "
+                "the workers start (see plas_flows.runtime.NANNY_SETTINGS)",
+                os.environ["MALLOC_TRIM_THRESHOLD_"],
+            )
 
     def claim_threads(self) -> None:
         """Give the calling task thread its share of CPU threads.

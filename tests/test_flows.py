@@ -275,7 +275,8 @@ def test_cluster_plan_follows_environment(monkeypatch):
 
 def test_local_cluster_workers_and_nannies_run_the_slowed_housekeeping(cluster, scheduler):
     """The settings reach the worker processes, a worker its nanny restarts after a crash too,
-    and the cluster's servers in this process; each worker gets its share of the CPUs."""
+    and the cluster's servers in this process; each worker gets its share of the CPUs and
+    glibc's own memory thresholds."""
     import dask
 
     local, client = cluster
@@ -287,6 +288,9 @@ def test_local_cluster_workers_and_nannies_run_the_slowed_housekeeping(cluster, 
         on_workers = client.run(lambda: {key: dask.config.get(key) for key in keys})
         assert len(on_workers) == 2 and all(seen == expected for seen in on_workers.values())
         assert set(client.run(lambda: os.environ["OMP_NUM_THREADS"]).values()) == {threads}
+        # Dask's default MALLOC_TRIM_THRESHOLD_ would unmap the engine's freed tensors.
+        trim = client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
+        assert set(trim.values()) == {None}
 
     assert_every_worker_has_them()
     victim = next(iter(client.scheduler_info()["workers"]))

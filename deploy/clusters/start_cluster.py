@@ -42,7 +42,12 @@ def cluster_class(kind: str) -> type:
 
 
 def main(spec_path: str) -> None:
+    import dask
+
+    from plas_flows.runtime import NANNY_SETTINGS
+
     spec = yaml.safe_load(Path(spec_path).read_text())
+    dask.config.set(NANNY_SETTINGS)  # the engine's memory stays mapped (see NANNY_SETTINGS)
     cluster = cluster_class(spec["kind"])(**spec.get("options", {}))
     if spec.get("scale"):
         cluster.scale(spec["scale"])
