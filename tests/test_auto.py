@@ -18,8 +18,8 @@ from plas.config import AutoConfig, EngineConfig, PropagationConfig
 from plas.engine.auto import (
     Candidate,
     Score,
-    extrapolate,
-    nested_predictions,
+    estimate_accuracy,
+    nested_choices,
     pick,
     point_ranks,
     sample_order,
@@ -215,25 +215,30 @@ def test_the_fair_estimate_scores_each_image_with_what_the_others_chose():
     default, lucky = Candidate("similarity", 1.0), Candidate("features", 1.0)
     truth = [np.ones(20, np.int64)] * 4
     predicted = {default: _predictions([10, 10, 10, 10]), lucky: _predictions([20, 10, 10, 10])}
-    fair = nested_predictions(predicted, truth, default, 0.0, 2)
-    assert [int(f.sum()) for f in fair] == [10, 10, 10, 10]  # the default everywhere
+    chosen = nested_choices(predicted, truth, default, 0.0, 2)
+    assert chosen[0] == default  # the image that made it win is scored with the default
+    assert [int(predicted[c][j].sum()) for j, c in enumerate(chosen)] == [10, 10, 10, 10]
     assert pick(predicted, truth, default, 0.0, 2)[0] == lucky  # what it would claim instead
 
 
-def test_the_estimate_carries_the_fair_score_by_the_chosen_gain_in_log_density():
-    candidate = Candidate("graph", 1.0)
-    fair, chosen, thinned = (
-        Score(candidate, 0.75, 0.62), Score(candidate, 0.8, 0.6), Score(candidate, 0.7, 0.65)
-    )  # fmt: skip
-    estimate = extrapolate(
-        fair, chosen, thinned, points_per_image=24, given_per_image=18, thinned_per_image=12
-    )
+def test_the_estimate_carries_the_fair_score_by_its_own_gain_in_log_density():
+    """The slope comes from the fair (nested) score at two densities on the same points, so the
+    winner's lucky score (0.95 here) moves nothing; its noise widens the standard error."""
+    truth = [np.ones(20, np.int64)] * 4
+    lucky = Score(Candidate("graph", 1.0), 0.95, 0.95)
+    density = {"points_per_image": 24, "given_per_image": 18, "thinned_per_image": 12}
+    fair, thinned = _predictions([15, 16, 14, 15]), _predictions([13, 15, 14, 14])
+    estimate = estimate_accuracy(fair, thinned, truth, 2, chosen=lucky, **density)
     reach = math.log(24 / 18) / math.log(18 / 12)
-    assert estimate.accuracy == pytest.approx(0.75 + 0.1 * reach)
-    assert estimate.accuracy_chosen == 0.8 and estimate.accuracy_given == 0.75
-    assert estimate.class_recall == 0.62  # fewer points scored better: no correction
-    capped = extrapolate(
-        Score(candidate, 0.99, 0.5), Score(candidate, 0.99, 0.5), Score(candidate, 0.5, 0.5),
+    assert estimate.accuracy_given == 0.75 and estimate.accuracy_thinned == 0.7
+    assert estimate.accuracy == pytest.approx(0.75 + 0.05 * reach)
+    assert estimate.accuracy_chosen == 0.95  # reported, not used
+    flat = estimate_accuracy(fair, fair, truth, 2, chosen=lucky, **density)
+    assert flat.accuracy == 0.75 and 0 < flat.accuracy_se < estimate.accuracy_se
+    worse = estimate_accuracy(fair, _predictions([17] * 4), truth, 2, chosen=lucky, **density)
+    assert worse.accuracy == 0.75  # fewer points scored better: no correction
+    capped = estimate_accuracy(
+        _predictions([20] * 4), _predictions([10] * 4), truth, 2, chosen=lucky,
         points_per_image=300, given_per_image=225, thinned_per_image=150,
     )  # fmt: skip
     assert capped.accuracy == 1.0

@@ -124,10 +124,12 @@ class Estimate:
     """Accuracy and mean class recall the survey's masks can expect at ``points_per_image``.
 
     ``accuracy_given`` is the fair score at ``given_per_image``: each sampled image scored with
-    the setting chosen on the other images, so no point both chooses and scores. The chosen
-    setting's own held-out score (``accuracy_chosen``, optimistic: it won on those points) and its
-    score from half the points on the same points (``accuracy_thinned``) give only the slope in
-    log density that carries the fair score to the full density."""
+    the setting chosen on the other images, so no point both chooses and scores.
+    ``accuracy_thinned`` is the same fair score (same images, same settings, same points scored)
+    from half of each image's points; the two give the slope in log density that carries the
+    fair score to the full density. ``accuracy_chosen`` is the winner's own held-out score,
+    reported only (optimistic: it won on those points). ``accuracy_se`` is the standard error
+    of ``accuracy`` (fair score and slope together), images as clusters."""
 
     points_per_image: float
     given_per_image: float
@@ -140,7 +142,7 @@ class Estimate:
     recall_thinned: float
     accuracy: float
     class_recall: float
-    accuracy_se: float  # standard error of accuracy_given, clustered by image
+    accuracy_se: float  # of accuracy, clustered by image
 
 
 @dataclass(frozen=True)
@@ -255,20 +257,17 @@ def choose_settings(
 
     predicted = out_of_fold(folds, candidates, classifiers and classifiers[0])
     winner, scored = pick(predicted, truth, default, auto.switch_margin, num_classes)
-    fair = nested_predictions(predicted, truth, default, auto.switch_margin, num_classes)
-    thinned = out_of_fold(halves, [winner], classifiers and classifiers[1])[winner]
-    chosen_score = next(s for s in scored if s.candidate == winner)
-    estimate = extrapolate(
-        _score(winner, np.concatenate(fair), np.concatenate(truth), num_classes),
-        chosen_score,
-        _score(winner, np.concatenate(thinned), np.concatenate(truth), num_classes),
+    nested = nested_choices(predicted, truth, default, auto.switch_margin, num_classes)
+    thinned = out_of_fold(halves, list(dict.fromkeys(nested)), classifiers and classifiers[1])
+    estimate = estimate_accuracy(
+        [predicted[c][j] for j, c in enumerate(nested)],
+        [thinned[c][j] for j, c in enumerate(nested)],
+        truth,
+        num_classes,
         points_per_image=float(np.mean([len(p) for p in points])),
         given_per_image=_mean_given(folds),
         thinned_per_image=_mean_given(halves),
-        accuracy_se=clustered_standard_error(
-            np.array([np.sum(f == t) for f, t in zip(fair, truth, strict=True)], float),
-            np.array([t.size for t in truth], float),
-        ),
+        chosen=next(s for s in scored if s.candidate == winner),
     )
     return AutoChoice(
         chosen=winner,
@@ -329,58 +328,71 @@ def pick(
     return scored[best].candidate, tuple(scored)
 
 
-def nested_predictions(
+def nested_choices(
     predicted: Mapping[Candidate, Sequence[np.ndarray]],
     truth: Sequence[np.ndarray],
     default: Candidate,
     margin: float,
     num_classes: int,
-) -> list[np.ndarray]:
-    """Each image's held-out predictions under the setting :func:`pick` chooses on the other
-    images (leave one image out): a score of the choosing procedure in which no point both
+) -> list[Candidate]:
+    """For each image, the setting :func:`pick` chooses on the other images (leave one image
+    out): scoring each image with it scores the choosing procedure, in which no point both
     chooses and scores, so the winner's luck does not inflate it."""
     images = range(len(truth))
     others = [[k for k in images if k != j] for j in images]
-    chosen = [pick(predicted, truth, default, margin, num_classes, rest)[0] for rest in others]
-    return [predicted[candidate][j] for j, candidate in zip(images, chosen, strict=True)]
+    return [pick(predicted, truth, default, margin, num_classes, rest)[0] for rest in others]
 
 
-def extrapolate(
-    fair: Score,
-    chosen: Score,
-    thinned: Score,
+def estimate_accuracy(
+    fair: Sequence[np.ndarray],
+    fair_thinned: Sequence[np.ndarray],
+    truth: Sequence[np.ndarray],
+    num_classes: int,
     *,
     points_per_image: float,
     given_per_image: float,
     thinned_per_image: float,
-    accuracy_se: float = 0.0,
+    chosen: Score,
 ) -> Estimate:
-    """Scores at ``points_per_image``: the ``fair`` score plus the chosen setting's gain per log
-    step of density (``chosen`` at ``given_per_image`` against ``thinned`` at
-    ``thinned_per_image``, on the same points), taken as at least 0; at most 1."""
+    """Scores at ``points_per_image`` from the nested held-out predictions per image at two
+    densities (``fair`` at ``given_per_image``, ``fair_thinned`` at ``thinned_per_image``, each
+    image under the same setting, chosen on the other images): the fair score plus its own gain
+    per log step of density, taken as at least 0; at most 1. ``chosen`` (the winner's own
+    held-out score) is only reported. The standard error is that of the whole estimate, fair
+    score and slope together, with images as clusters."""
     if given_per_image > thinned_per_image:
         reach = math.log(points_per_image / given_per_image) / math.log(
             given_per_image / thinned_per_image
         )
     else:  # one point per image in both: no slope to measure
         reach = 0.0
+    flat = np.concatenate(truth)
+    high = _score(chosen.candidate, np.concatenate(fair), flat, num_classes)
+    low = _score(chosen.candidate, np.concatenate(fair_thinned), flat, num_classes)
 
-    def at_full(value: float, high: float, low: float) -> float:
-        return min(1.0, value + reach * max(0.0, high - low))
+    def at_full(value: float, below: float) -> float:
+        return min(1.0, value + reach * max(0.0, value - below))
 
+    right = np.array([np.sum(f == t) for f, t in zip(fair, truth, strict=True)], float)
+    right_thinned = np.array(
+        [np.sum(f == t) for f, t in zip(fair_thinned, truth, strict=True)], float
+    )
+    counts = np.array([t.size for t in truth], float)
+    if high.accuracy > low.accuracy:  # the slope is used: its noise is the estimate's too
+        right = (1 + reach) * right - reach * right_thinned
     return Estimate(
         points_per_image=points_per_image,
         given_per_image=given_per_image,
         thinned_per_image=thinned_per_image,
-        accuracy_given=fair.accuracy,
-        recall_given=fair.class_recall,
+        accuracy_given=high.accuracy,
+        recall_given=high.class_recall,
         accuracy_chosen=chosen.accuracy,
         recall_chosen=chosen.class_recall,
-        accuracy_thinned=thinned.accuracy,
-        recall_thinned=thinned.class_recall,
-        accuracy=at_full(fair.accuracy, chosen.accuracy, thinned.accuracy),
-        class_recall=at_full(fair.class_recall, chosen.class_recall, thinned.class_recall),
-        accuracy_se=accuracy_se,
+        accuracy_thinned=low.accuracy,
+        recall_thinned=low.class_recall,
+        accuracy=at_full(high.accuracy, low.accuracy),
+        class_recall=at_full(high.class_recall, low.class_recall),
+        accuracy_se=clustered_standard_error(right, counts),
     )
 
 

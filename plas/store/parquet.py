@@ -117,7 +117,7 @@ ESTIMATES_SCHEMA = _schema(
         pa.field("recall_thinned", pa.float64(), nullable=False),
         pa.field("estimated_accuracy", pa.float64(), nullable=False),  # at points_per_image
         pa.field("estimated_class_recall", pa.float64(), nullable=False),
-        pa.field("accuracy_se", pa.float64(), nullable=False),  # of accuracy_given, by image
+        pa.field("accuracy_se", pa.float64(), nullable=False),  # of the estimate, by image
         pa.field("recorded_at", _TIME),
     ],
 )
