@@ -1,0 +1,341 @@
+"""How close ``unlabelled_rule: auto``'s estimated accuracy comes to the accuracy its masks
+measure on the dense masks, for estimators that differ only in how they read the held-out points.
+
+Each photo fold of ``bench/stage_one_cv.py`` (EilatMixx, photo-level folds) is a survey. Once per
+(count, draw, fold) this bench propagates every tile of the fold with each candidate of
+``AutoConfig`` held out both ways auto holds points out (``folds`` groups, and halves), and at
+full density, and caches each candidate's held-out predictions and its confusion matrix per
+tile against the dense mask (``--cache``). The estimators are then replayed from the cache, so
+changing one costs no propagation:
+
+- ``shipped``: :func:`plas.engine.auto.choose_settings` as shipped on the first ``max_images``
+  sampled tiles (the ``survey`` classifiers are fitted without the held-out group of every tile
+  of the fold, not only the sampled ones: a small difference);
+- the other rows: :func:`plas.engine.auto.estimate_accuracy` with its density correction, at
+  ``max_images`` of 8 and of every tile.
+
+The measured accuracy of a survey is the pixel accuracy, pooled over every tile of the fold, of
+the masks made with the setting auto chose (points are drawn uniformly over labelled pixels, so
+point and pixel accuracy estimate one number). A constant fitted here (``--fit``) is fitted on
+two folds and reported on the third.
+
+    python bench/auto_estimate.py --points 10,25 --draws 3 --max-side 345   # fill, then report
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import pickle
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from plas.config import PropagationConfig
+from plas.engine.auto import (
+    Candidate,
+    _full_resolution_features,
+    _out_of_fold,
+    _split_classifiers,
+    clustered_standard_error,
+    nested_choices,
+    pick,
+    point_ranks,
+    sample_order,
+)
+from plas.engine.ensemble import vote
+from plas.engine.features import build_encoder
+from plas.engine.pipeline import propagate
+from plas.engine.propagate import segment_classes
+from plas.engine.survey import fit_survey_classifier, point_features
+from plas.labels.labelset import read_labelset
+from plas.metrics import confusion_matrix, scores
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from stage_one_cv import Tile, draw_points, load_tiles, photo_folds  # noqa: E402
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class SurveyRecord:
+    """What one fold-survey's propagations give, in ``sample_order`` (the first ``max_images``
+    are what auto samples): per tile its points' classes, held-out predictions per candidate
+    (``folds`` split and halves split), and the dense confusion matrix per candidate."""
+
+    names: list[str]
+    truth: list[np.ndarray]
+    folds: list[np.ndarray]
+    halves: list[np.ndarray]
+    candidates: list[Candidate]
+    predicted_folds: dict[Candidate, list[np.ndarray]]
+    predicted_halves: dict[Candidate, list[np.ndarray]]
+    confusion: dict[Candidate, list[np.ndarray]]
+    seconds: float
+
+
+def auto_config(base: PropagationConfig) -> PropagationConfig:
+    return base.model_copy(
+        update={"engine": base.engine.model_copy(update={"unlabelled_rule": "auto"})}
+    )
+
+
+def record_survey(
+    survey: list[Tile], count: int, draw: int, num_classes: int, encoder: torch.nn.Module
+) -> SurveyRecord:
+    """Every candidate on every tile of ``survey``: held out (both splits) and at full density."""
+    started = time.perf_counter()
+    base = PropagationConfig()
+    config = auto_config(base)
+    points = [draw_points(t, count, draw) for t in survey]
+    ids = [t.name for t in survey]
+    order = sample_order(ids, [len(p) for p in points], config.auto.seed)
+    tiles = [survey[i] for i in order]
+    points = [points[i] for i in order]
+    images = [t.image for t in tiles]
+    ranks = [point_ranks(p, t.name, config.auto.seed) for p, t in zip(points, tiles, strict=True)]
+    folds, halves = [r % config.auto.folds for r in ranks], [r % 2 for r in ranks]
+    sources = [_full_resolution_features(image, config, encoder, "cpu") for image in images]
+    classifiers = _split_classifiers(sources, points, (folds, halves), config, num_classes, None)
+    candidates = [
+        Candidate(rule, factor)
+        for rule in config.auto.rules
+        for factor in config.auto.conflict_factors
+        if rule != "survey" or classifiers is not None
+    ]
+
+    def held_out(groups, index):
+        return _out_of_fold(
+            images, points, groups, candidates, config, encoder, "cpu", sources,
+            classifiers and classifiers[index],
+        )  # fmt: skip
+
+    predicted_folds, predicted_halves = held_out(folds, 0), held_out(halves, 1)
+    rows, labels = point_features(images, points, base.engine, encoder)
+    classifier = fit_survey_classifier(rows, labels, num_classes)
+    confusion: dict[Candidate, list[np.ndarray]] = {c: [] for c in candidates}
+    for tile, tile_points, source in zip(tiles, points, sources, strict=True):
+        flat = tile_points.rows.astype(np.int64) * tile.image.shape[1] + tile_points.cols
+        for factor in config.auto.conflict_factors:
+            factor_config = Candidate("similarity", factor).apply(base)
+            result = propagate(tile.image, tile_points, factor_config, encoder=encoder)
+            for candidate in (c for c in candidates if c.conflict_factor == factor):
+                engine = factor_config.engine.model_copy(update={"unlabelled_rule": candidate.rule})
+                masks = np.stack([
+                    segment_classes(
+                        segments, flat, tile_points.classes, source, member, engine, classifier
+                    )[segments]
+                    for segments, member in zip(
+                        result.segments, factor_config.active_members, strict=True
+                    )
+                ])  # fmt: skip
+                mask, _ = vote(masks, base.tie_break)
+                confusion[candidate].append(tile.confusion(mask, num_classes))
+    return SurveyRecord(
+        names=[t.name for t in tiles],
+        truth=[p.classes.astype(np.int64) for p in points],
+        folds=folds,
+        halves=halves,
+        candidates=candidates,
+        predicted_folds=predicted_folds,
+        predicted_halves=predicted_halves,
+        confusion=confusion,
+        seconds=time.perf_counter() - started,
+    )
+
+
+def fill(args: argparse.Namespace) -> None:
+    """Record every (count, draw, fold) survey not yet in the cache."""
+    eilat = args.data / "eilatmixx"
+    tiles = load_tiles(eilat, args.max_side, None)
+    folds = photo_folds(tiles, args.folds)
+    num_classes = len(read_labelset(eilat / "legend.txt", "index_names"))
+    encoder = build_encoder(PropagationConfig().engine)
+    args.cache.mkdir(parents=True, exist_ok=True)
+    for draw in range(args.draws):  # whole draws first: a stopped run has every count
+        for count in args.counts:
+            for fold in sorted(set(folds.values())):
+                path = args.cache / f"side{args.max_side}-{count}-{draw}-{fold}.pkl"
+                if path.exists():
+                    continue
+                survey = [t for t in tiles if folds[t.photo] == fold]
+                record = record_survey(survey, count, draw, num_classes, encoder)
+                path.write_bytes(pickle.dumps(record))
+                print(
+                    f"recorded {count} points draw {draw} fold {fold}: {len(survey)} tiles, "
+                    f"{record.seconds:.0f} s",
+                    file=sys.stderr,
+                    flush=True,
+                )
+
+
+def _mean_given(groups: list[np.ndarray]) -> float:
+    return float(np.mean([np.mean([np.sum(g != k) for k in np.unique(g)]) for g in groups]))
+
+
+def replay(record: SurveyRecord, max_images: int | None, num_classes: int) -> dict[str, object]:
+    """Every estimator on the first ``max_images`` tiles of ``record`` (all when None), with
+    the measured accuracy of the setting auto chose there (pooled over every tile)."""
+    config = PropagationConfig().auto
+    sample = slice(None) if max_images is None else slice(max_images)
+    truth = record.truth[sample]
+    folds, halves = record.folds[sample], record.halves[sample]
+    on_folds = {c: v[sample] for c, v in record.predicted_folds.items()}
+    on_halves = {c: v[sample] for c, v in record.predicted_halves.items()}
+    default = Candidate(config.default_rule, config.default_conflict_factor)
+    winner, scored = pick(on_folds, truth, default, config.switch_margin, num_classes)
+    chosen_per_image = nested_choices(on_folds, truth, default, config.switch_margin, num_classes)
+    points_per_image = float(np.mean([t.size for t in truth]))
+    given, thinned = _mean_given(folds), _mean_given(halves)
+    reach = math.log(points_per_image / given) / math.log(given / thinned)
+    flat_truth = np.concatenate(truth)
+
+    def pooled(values: list[np.ndarray]) -> tuple[float, float]:
+        result = scores(confusion_matrix(np.concatenate(values), flat_truth, num_classes))
+        return result.pa, result.mpa
+
+    fair = pooled([on_folds[c][j] for j, c in enumerate(chosen_per_image)])
+    fair_thin = pooled([on_halves[c][j] for j, c in enumerate(chosen_per_image)])
+    own = pooled(on_folds[winner])
+    own_thin = pooled(on_halves[winner])
+    counts = np.array([t.size for t in truth], float)
+
+    def correct(predicted: list[np.ndarray]) -> np.ndarray:
+        return np.array([np.sum(p == t) for p, t in zip(predicted, truth, strict=True)], float)
+
+    fair_correct = correct([on_folds[c][j] for j, c in enumerate(chosen_per_image)])
+    thin_correct = correct([on_halves[c][j] for j, c in enumerate(chosen_per_image)])
+    measured = scores(sum(record.confusion[winner]))
+    per_tile = np.mean([scores(m).pa for m in record.confusion[winner]])
+    return {
+        "winner": winner,
+        "measured": (measured.pa, measured.mpa),
+        "measured_tile_mean": per_tile,
+        "fair": fair,
+        "fair_thin": fair_thin,
+        "own": own,
+        "own_thin": own_thin,
+        "reach": reach,
+        "images": len(truth),
+        "se_fair": clustered_standard_error(fair_correct, counts),
+        "se_slope": clustered_standard_error(
+            (1 + reach) * fair_correct - reach * thin_correct, counts
+        ),
+    }
+
+
+def estimators(r: dict[str, object], shrink: float = 1.0) -> dict[str, tuple[float, float]]:
+    """(accuracy, class recall) by estimator name, from one :func:`replay`."""
+    reach = r["reach"]
+
+    def step(base, high, low, clip=True, k=1.0):
+        out = []
+        for b, h, lo in zip(base, high, low, strict=True):
+            gain = k * reach * (h - lo)
+            out.append(min(1.0, b + (max(0.0, gain) if clip else gain)))
+        return tuple(out)
+
+    return {
+        "shipped (winner slope)": step(r["fair"], r["own"], r["own_thin"]),
+        "no density step": tuple(r["fair"]),
+        "fair slope, >= 0": step(r["fair"], r["fair"], r["fair_thin"]),
+        "fair slope": step(r["fair"], r["fair"], r["fair_thin"], clip=False),
+        "fair slope x k (cv)": step(r["fair"], r["fair"], r["fair_thin"], k=shrink),
+    }
+
+
+def fit_shrink(train: list[dict[str, object]], shrinks: np.ndarray) -> float:
+    """The factor on the fair slope with the least mean |error| on ``train`` (other folds)."""
+
+    def loss(k: float) -> float:
+        return float(np.mean([
+            abs(estimators(r, k)["fair slope x k (cv)"][0] - r["measured"][0]) for r in train
+        ]))  # fmt: skip
+
+    return float(min(shrinks, key=loss))
+
+
+def report(args: argparse.Namespace) -> None:
+    """The error table: estimate - measured per estimator and sample size, mean +- std over the
+    fold-surveys of every draw, mean |error|; the shrink k is fitted on the other folds."""
+    num_classes = len(read_labelset(args.data / "eilatmixx" / "legend.txt", "index_names"))
+    records = {}
+    for path in sorted(args.cache.glob(f"side{args.max_side}-*.pkl")):
+        count, draw, fold = (int(x) for x in path.stem.split("-")[1:])
+        if count in args.counts and draw < args.draws:
+            records[count, draw, fold] = pickle.loads(path.read_bytes())
+    shrinks = np.round(np.arange(0.0, 2.01, 0.1), 2)
+    rows: dict[tuple[str, str], dict[int, str]] = {}
+    for images_label, max_images in (("8", 8), ("all", None)):
+        replays = {k: replay(v, max_images, num_classes) for k, v in records.items()}
+        for count in args.counts:
+            keys = [k for k in replays if k[0] == count]
+            if not keys:
+                continue
+            fitted = {
+                fold: fit_shrink([replays[k] for k in keys if k[2] != fold], shrinks)
+                for fold in {k[2] for k in keys}
+            }
+            errors: dict[str, list[float]] = {}
+            recall_errors: dict[str, list[float]] = {}
+            covered = []
+            for key in keys:
+                r = replays[key]
+                for name, (acc, rec) in estimators(r, fitted[key[2]]).items():
+                    errors.setdefault(name, []).append(100 * (acc - r["measured"][0]))
+                    recall_errors.setdefault(name, []).append(100 * (rec - r["measured"][1]))
+                estimate = estimators(r)["fair slope"][0]
+                covered.append(abs(estimate - r["measured"][0]) <= 2 * r["se_slope"])
+            for name, values in errors.items():
+                rows.setdefault((name, images_label), {})[count] = (
+                    f"{np.mean(values):+5.1f} ±{np.std(values):4.1f} |{np.mean(np.abs(values)):4.1f}|"
+                    f" r{np.mean(recall_errors[name]):+5.1f}"
+                )
+            info = [replays[k] for k in keys]
+            print(
+                f"{count} points, max_images {images_label}: {len(keys)} surveys; "
+                f"images {np.mean([r['images'] for r in info]):.1f}; se fair "
+                f"{100 * np.mean([r['se_fair'] for r in info]):.1f}, se with slope "
+                f"{100 * np.mean([r['se_slope'] for r in info]):.1f}; +-2 se covers "
+                f"{np.mean(covered):.0%}; k per fold {fitted}; measured tile-mean - pooled "
+                f"{100 * np.mean([r['measured_tile_mean'] - r['measured'][0] for r in info]):+.1f};"
+                f" chose "
+                + ", ".join(f"{c.rule} {c.conflict_factor:g}" for c in (r["winner"] for r in info))
+            )
+    print(f"{'estimator':<26}{'images':>7}" + "".join(f"{c:>30}" for c in args.counts))
+    for (name, images_label), cells in rows.items():
+        print(
+            f"{name:<26}{images_label:>7}"
+            + "".join(f"{cells.get(c, '-'):>30}" for c in args.counts)
+        )
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", type=Path, default=REPO_ROOT.parent / "shared" / "data")
+    parser.add_argument("--max-side", type=int, default=345)
+    parser.add_argument("--points", default="10,25")
+    parser.add_argument("--draws", type=int, default=3)
+    parser.add_argument("--folds", type=int, default=3)
+    parser.add_argument("--cache", type=Path, default=REPO_ROOT / "var" / "bench" / "auto_estimate")
+    parser.add_argument("--report-only", action="store_true", help="print from the cache")
+    args = parser.parse_args(argv)
+    args.counts = [int(c) for c in args.points.split(",")]
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    torch.set_num_threads(1)
+    if not args.report_only:
+        fill(args)
+    report(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
