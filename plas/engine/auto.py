@@ -24,13 +24,16 @@ but not as the winner's own score, which keeps the luck that made it win. The fa
 nested: each sampled image is scored with the setting the same rule chooses on the other
 sampled images (leave one image out), so no point both chooses and scores; it measures the
 choosing procedure, which is what the survey's masks get. It is measured at a lower density than
-the run's (a fold is held out), so the chosen setting is also run from half of each image's
-points (each half held out in turn, on the same points), and the fair score is carried to the
-full density by the chosen setting's gain per step of log(points per image) between the two:
+the run's (a fold is held out), so each sampled image is also scored, under the same setting and
+on the same points, from half of its points (each half held out in turn), and the fair score is
+carried to the full density by its own gain per step of log(points per image) between the two:
 accuracy grows about linearly in log density over 10-300 points (issue 16's table: 33, 42, 64,
-75 mIoU at 10, 25, 100, 300). The gain is taken as no less than 0 (more points do not make
-masks worse on average) and the result is capped at 1. The estimate carries the standard error
-of the fair score, with images as clusters.
+75 mIoU at 10, 25, 100, 300). The slope is the fair score's, not the winner's: the winner's own
+held-out score is a maximum over the candidates on those very points, and its gain over its
+thinned score carried that luck into the estimate (the earlier estimate, +6.8 points over the
+measured accuracy at 10 points per image, owed +4.4 of it to that step). The gain is taken as no
+less than 0 (more points do not make masks worse on average) and the result is capped at 1. The
+estimate carries its standard error (fair score and slope together), with images as clusters.
 
 Cost: ``max_images`` x (``folds`` x len(conflict_factors) + 2) propagations per survey (80 at
 the defaults) plus one feature pass per image and the ``survey`` candidate's classifiers (one
@@ -46,7 +49,9 @@ points over the pixel accuracy measured on the dense masks (mean absolute error 
 +9.2 and 12.3), with a standard error of 7.2 on 80 held-out points in 8 images: the fair score
 at the given density alone is +2.4 off (mean absolute error 4.4), and the density step, measured
 between 5 and 7.5 points per image on those 80 points, adds the rest. Per survey the estimate
-cannot be closer than its standard error; more sampled images would narrow it.
+cannot be closer than its standard error; more sampled images would narrow it. Those figures
+are the earlier estimate's (the winner's slope); ``bench/auto_estimate.py`` replays both from one
+cache of held-out and dense scores per fold-survey.
 """
 
 from __future__ import annotations
