@@ -11,8 +11,9 @@ changing one costs no propagation:
 - ``shipped``: :func:`plas.engine.auto.choose_settings` as shipped on the first ``max_images``
   sampled tiles (the ``survey`` classifiers are fitted without the held-out group of every tile
   of the fold, not only the sampled ones: a small difference);
-- the other rows: :func:`plas.engine.auto.estimate_accuracy` with its density correction, at
-  ``max_images`` of 8 and of every tile.
+- the other rows: other density steps, replayed here; ``fair slope, >= 0`` is what
+  :func:`plas.engine.auto.estimate_accuracy` computes. Every row at ``max_images`` 8 and at
+  every tile of the fold.
 
 The measured accuracy of a survey is the pixel accuracy, pooled over every tile of the fold, of
 the masks made with the setting auto chose (points are drawn uniformly over labelled pixels, so
@@ -20,6 +21,11 @@ point and pixel accuracy estimate one number). A constant fitted here (``--fit``
 two folds and reported on the third.
 
     python bench/auto_estimate.py --points 10,25 --draws 3 --max-side 345   # fill, then report
+    python bench/auto_estimate.py --points 10,25 --draws 2 --report-only    # reprint from the cache
+
+Measured (2 draws x 3 folds, 345 px; 110-150 s per fold-survey on one thread): see the h19b
+report; at 10 points the winner-slope estimate was +4.2 +- 4.1 over the measured accuracy on 8
+images, +3.9 +- 4.0 with the fair slope, +1.0 +- 3.8 with the fair slope on every tile.
 """
 
 from __future__ import annotations
