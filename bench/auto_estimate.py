@@ -23,9 +23,10 @@ two folds and reported on the third.
     python bench/auto_estimate.py --points 10,25 --draws 3 --max-side 345   # fill, then report
     python bench/auto_estimate.py --points 10,25 --draws 2 --report-only    # reprint from the cache
 
-Measured (2 draws x 3 folds, 345 px; 110-150 s per fold-survey on one thread): see the h19b
-report; at 10 points the winner-slope estimate was +4.2 +- 4.1 over the measured accuracy on 8
-images, +3.9 +- 4.0 with the fair slope, +1.0 +- 3.8 with the fair slope on every tile.
+Measured (2 draws x 3 folds, 345 px, AMD EPYC; 110-150 s per fold-survey on one thread): at 10
+points per image the winner-slope estimate was +4.2 +- 4.1 over the measured accuracy on 8
+images, +3.9 +- 4.0 with the fair slope, +1.0 +- 3.8 with the fair slope on every tile; at 25
+points -0.8 +- 6.9, -1.0 +- 6.9 and +0.4 +- 4.7.
 """
 
 from __future__ import annotations
