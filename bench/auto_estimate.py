@@ -46,18 +46,17 @@ from plas.config import PropagationConfig
 from plas.engine.auto import (
     Candidate,
     _full_resolution_features,
+    _mean_given,
     _out_of_fold,
     _split_classifiers,
+    candidate_masks,
     clustered_standard_error,
     nested_choices,
     pick,
     point_ranks,
     sample_order,
 )
-from plas.engine.ensemble import vote
 from plas.engine.features import build_encoder
-from plas.engine.pipeline import propagate
-from plas.engine.propagate import segment_classes
 from plas.engine.survey import fit_survey_classifier, point_features
 from plas.labels.labelset import read_labelset
 from plas.metrics import confusion_matrix, scores
@@ -126,21 +125,12 @@ def record_survey(
     classifier = fit_survey_classifier(rows, labels, num_classes)
     confusion: dict[Candidate, list[np.ndarray]] = {c: [] for c in candidates}
     for tile, tile_points, source in zip(tiles, points, sources, strict=True):
-        flat = tile_points.rows.astype(np.int64) * tile.image.shape[1] + tile_points.cols
         for factor in config.auto.conflict_factors:
-            factor_config = Candidate("similarity", factor).apply(base)
-            result = propagate(tile.image, tile_points, factor_config, encoder=encoder)
-            for candidate in (c for c in candidates if c.conflict_factor == factor):
-                engine = factor_config.engine.model_copy(update={"unlabelled_rule": candidate.rule})
-                masks = np.stack([
-                    segment_classes(
-                        segments, flat, tile_points.classes, source, member, engine, classifier
-                    )[segments]
-                    for segments, member in zip(
-                        result.segments, factor_config.active_members, strict=True
-                    )
-                ])  # fmt: skip
-                mask, _ = vote(masks, base.tie_break)
+            same = [c for c in candidates if c.conflict_factor == factor]
+            masks = candidate_masks(
+                tile.image, tile_points, same, base, encoder, "cpu", classifier, source
+            )
+            for candidate, mask in masks.items():
                 confusion[candidate].append(tile.confusion(mask, num_classes))
     return SurveyRecord(
         names=[t.name for t in tiles],
@@ -178,10 +168,6 @@ def fill(args: argparse.Namespace) -> None:
                     file=sys.stderr,
                     flush=True,
                 )
-
-
-def _mean_given(groups: list[np.ndarray]) -> float:
-    return float(np.mean([np.mean([np.sum(g != k) for k in np.unique(g)]) for g in groups]))
 
 
 def replay(record: SurveyRecord, max_images: int | None, num_classes: int) -> dict[str, object]:

@@ -506,25 +506,40 @@ def _held_out_predictions(
     classifier: SurveyClassifier | None,
     source: FullResolutionFeatures,
 ) -> dict[Candidate, np.ndarray]:
-    """Each candidate's class at the ``held`` points [P], from one propagation of ``given``
-    (candidates of one conflict factor): every rule re-labels the same segments, reading the
-    image's features ``source`` (:func:`_full_resolution_features`, computed once per image)."""
+    """Each candidate's class at the ``held`` points [P], from :func:`candidate_masks` of
+    ``given``."""
+    masks = candidate_masks(image, given, candidates, config, encoder, device, classifier, source)
+    return {candidate: mask[held.rows, held.cols] for candidate, mask in masks.items()}
+
+
+def candidate_masks(
+    image: np.ndarray,
+    given: Points,
+    candidates: Sequence[Candidate],
+    config: PropagationConfig,
+    encoder: nn.Module,
+    device: str | torch.device,
+    classifier: SurveyClassifier | None,
+    source: FullResolutionFeatures,
+) -> dict[Candidate, np.ndarray]:
+    """Each candidate's voted mask [H, W] from one propagation of ``given`` (candidates of one
+    conflict factor): every rule re-labels the same segments, reading the image's features
+    ``source`` (:func:`_full_resolution_features`, computed once per image)."""
     factor_config = Candidate("similarity", candidates[0].conflict_factor).apply(config)
     result = propagate(image, given, factor_config, device=device, encoder=encoder)
     members = factor_config.active_members
     flat = given.rows.astype(np.int64) * image.shape[1] + given.cols
-    found = {}
+    masks = {}
     for candidate in candidates:
         engine = factor_config.engine.model_copy(update={"unlabelled_rule": candidate.rule})
-        masks = np.stack([
+        member_masks = np.stack([
             segment_classes(segments, flat, given.classes, source, member, engine, classifier)[
                 segments
             ]
             for segments, member in zip(result.segments, members, strict=True)
         ])  # fmt: skip
-        mask, _ = vote(masks, config.tie_break)
-        found[candidate] = mask[held.rows, held.cols]
-    return found
+        masks[candidate], _ = vote(member_masks, config.tie_break)
+    return masks
 
 
 def _full_resolution_features(
