@@ -14,3 +14,13 @@ import os
 # The embedded (serverless) mode starts a temporary Prefect server; on a busy laptop or CI runner
 # its default 20 s start-up allowance is too short. Set before Prefect reads its settings.
 os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
+
+# The flow process reads small Parquet tables from many threads (Prefect's task threads), and
+# Arrow's default pool (mimalloc) keeps what each thread freed: the flow's peak memory grew by
+# 62 MB over a 1,000-image survey, 33 MB with the system allocator (bench/scale.py's flow peak
+# RSS). Child processes (Dask workers) inherit the choice; a user's own setting wins.
+if "ARROW_DEFAULT_MEMORY_POOL" not in os.environ:
+    import pyarrow
+
+    os.environ["ARROW_DEFAULT_MEMORY_POOL"] = "system"
+    pyarrow.set_memory_pool(pyarrow.system_memory_pool())  # pyarrow may be imported already

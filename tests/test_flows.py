@@ -275,9 +275,10 @@ def test_cluster_plan_follows_environment(monkeypatch):
 
 def test_local_cluster_workers_and_nannies_run_the_slowed_housekeeping(cluster, scheduler):
     """The settings reach the worker processes, a worker its nanny restarts after a crash too,
-    and the cluster's servers in this process; each worker gets its share of the CPUs and
-    glibc's own memory thresholds."""
+    and the cluster's servers in this process; each worker gets its share of the CPUs,
+    glibc's own memory thresholds and, as this process, Arrow's system allocator."""
     import dask
+    import pyarrow
 
     local, client = cluster
     keys = list(runtime.LOCAL_CLUSTER_SETTINGS)
@@ -291,7 +292,10 @@ def test_local_cluster_workers_and_nannies_run_the_slowed_housekeeping(cluster, 
         # Dask's default MALLOC_TRIM_THRESHOLD_ would unmap the engine's freed tensors.
         trim = client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
         assert set(trim.values()) == {None}
+        pools = client.run(lambda: pyarrow.default_memory_pool().backend_name)
+        assert set(pools.values()) == {"system"}
 
+    assert pyarrow.default_memory_pool().backend_name == "system"
     assert_every_worker_has_them()
     victim = next(iter(client.scheduler_info()["workers"]))
     os.kill(client.run(os.getpid, workers=[victim])[victim], signal.SIGKILL)
