@@ -27,7 +27,8 @@ With ``--folds K`` every row is cross-validated by source photo instead: the pho
 into K groups, each validated once by a model trained on the others (with 4 folds and the
 default split seed, fold 0 is the split above), and one table per row gives each fold's scores
 and their mean and spread; ``--fold`` runs some of the folds only (a later call with every fold
-and ``--resume`` only scores the finished runs again and prints the whole table).
+and ``--resume`` only scores the finished runs again, keeping the CPU cost and peak memory
+measured when each trained, and prints the whole table).
 
 The paper's ratio (UCSD Mosaics): 58.81 / 62.86 mIoU = 94 %; its Eilat result for PLAS masks
 (23 training photos, 500 epochs, a GPU): mIoU 58.33.
@@ -293,6 +294,15 @@ def run_child(args: argparse.Namespace, name: str, seed: int, fold: int) -> dict
     # The same model on the dense masks of the photos it trained on: both scores low is
     # under-fitting (or a bug), training high and validation low is the photo-to-photo gap.
     fit = evaluate_segmenter(result.last_checkpoint, dense_train, device=args.device)
+    # Cost of the training: a resumed run counts the epochs this call trained; a run finished
+    # before is only scored again and keeps the cost measured when it trained.
+    cost = {
+        "cpu_seconds_per_epoch": cpu_seconds / trained if trained else None,
+        "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+    earlier = run_dir / "result.json"
+    if not trained and earlier.exists():
+        cost = {key: json.loads(earlier.read_text()).get(key) for key in cost}
     summary = {
         "row": name,
         "seed": seed,
@@ -303,10 +313,8 @@ def run_child(args: argparse.Namespace, name: str, seed: int, fold: int) -> dict
         "per_class_iou": evaluation.summary()["per_class_iou"],
         "train": fit.scores.as_percent(),
         "seconds_per_epoch": float(np.mean([r.seconds for r in result.history])),
-        # Over the epochs this call trained (a resumed run: those after its checkpoint).
-        "cpu_seconds_per_epoch": cpu_seconds / trained if trained else None,
         "curve": [100 * r.miou for r in result.history],
-        "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        **cost,
     }
     if args.device.startswith("cuda"):
         import torch
