@@ -51,6 +51,7 @@ from plas.engine.auto import (
     _split_classifiers,
     candidate_masks,
     clustered_standard_error,
+    correct_per_image,
     nested_choices,
     pick,
     point_ranks,
@@ -191,17 +192,14 @@ def replay(record: SurveyRecord, max_images: int | None, num_classes: int) -> di
         result = scores(confusion_matrix(np.concatenate(values), flat_truth, num_classes))
         return result.pa, result.mpa
 
-    fair = pooled([on_folds[c][j] for j, c in enumerate(chosen_per_image)])
-    fair_thin = pooled([on_halves[c][j] for j, c in enumerate(chosen_per_image)])
+    nested = [on_folds[c][j] for j, c in enumerate(chosen_per_image)]
+    nested_thin = [on_halves[c][j] for j, c in enumerate(chosen_per_image)]
+    fair, fair_thin = pooled(nested), pooled(nested_thin)
     own = pooled(on_folds[winner])
     own_thin = pooled(on_halves[winner])
     counts = np.array([t.size for t in truth], float)
-
-    def correct(predicted: list[np.ndarray]) -> np.ndarray:
-        return np.array([np.sum(p == t) for p, t in zip(predicted, truth, strict=True)], float)
-
-    fair_correct = correct([on_folds[c][j] for j, c in enumerate(chosen_per_image)])
-    thin_correct = correct([on_halves[c][j] for j, c in enumerate(chosen_per_image)])
+    fair_correct = correct_per_image(nested, truth)
+    thin_correct = correct_per_image(nested_thin, truth)
     measured = scores(sum(record.confusion[winner]))
     per_tile = np.mean([scores(m).pa for m in record.confusion[winner]])
     return {

@@ -378,10 +378,7 @@ def estimate_accuracy(
     def at_full(value: float, below: float) -> float:
         return min(1.0, value + reach * max(0.0, value - below))
 
-    right = np.array([np.sum(f == t) for f, t in zip(fair, truth, strict=True)], float)
-    right_thinned = np.array(
-        [np.sum(f == t) for f, t in zip(fair_thinned, truth, strict=True)], float
-    )
+    right, right_thinned = correct_per_image(fair, truth), correct_per_image(fair_thinned, truth)
     counts = np.array([t.size for t in truth], float)
     if high.accuracy > low.accuracy:  # the slope is used: its noise is the estimate's too
         right = (1 + reach) * right - reach * right_thinned
@@ -399,6 +396,12 @@ def estimate_accuracy(
         class_recall=at_full(high.class_recall, low.class_recall),
         accuracy_se=clustered_standard_error(right, counts),
     )
+
+
+def correct_per_image(predicted: Sequence[np.ndarray], truth: Sequence[np.ndarray]) -> np.ndarray:
+    """Correctly predicted held-out points of each image, float [images]: the cluster totals of
+    :func:`clustered_standard_error`."""
+    return np.array([np.sum(p == t) for p, t in zip(predicted, truth, strict=True)], float)
 
 
 def clustered_standard_error(totals: np.ndarray, counts: np.ndarray) -> float:
