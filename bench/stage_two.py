@@ -302,7 +302,8 @@ def run_child(args: argparse.Namespace, name: str, seed: int, fold: int) -> dict
     }
     earlier = run_dir / "result.json"
     if not trained and earlier.exists():
-        cost = {key: json.loads(earlier.read_text()).get(key) for key in cost}
+        measured = json.loads(earlier.read_text())
+        cost = {key: measured.get(key) for key in cost}
     summary = {
         "row": name,
         "seed": seed,
