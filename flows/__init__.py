@@ -17,8 +17,8 @@ os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
 
 # The flow process reads small Parquet tables from many threads (Prefect's task threads), and
 # Arrow's default pool (mimalloc) keeps what each thread freed: the flow's peak memory grew by
-# 62 MB over a 1,000-image survey, 33 MB with the system allocator (bench/scale.py's flow peak
-# RSS). Child processes (Dask workers) inherit the choice; a user's own setting wins.
+# 60-68 MB over a 1,000-image survey, 29-40 MB with the system allocator (3 runs each, a fast
+# engine). Child processes (Dask workers) inherit the choice; a user's own setting wins.
 if "ARROW_DEFAULT_MEMORY_POOL" not in os.environ:
     import pyarrow
 
