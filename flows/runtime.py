@@ -93,6 +93,9 @@ def dask_client(
     if _active_clients:
         yield _active_clients[-1][0]
         return
+    import dask
+
+    dask.config.set(FLOW_PROCESS_SETTINGS)  # before any client or scheduler opens its streams
     plan = plan_cluster(scheduler_address, n_workers)
     log.info("Dask cluster: %s", plan)
     cluster: Any = None
@@ -102,7 +105,6 @@ def dask_client(
     if plan.kind == "address":
         client = Client(plan.address)
     elif plan.kind == "local-cuda":
-        import dask
         from dask_cuda import LocalCUDACluster
 
         dask.config.set(NANNY_SETTINGS)
@@ -121,6 +123,15 @@ def dask_client(
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+# Dask keeps the last 1,000 batches sent on each of its message streams, for debugging. In the
+# flow process those are the client's task submissions and, on a local cluster, the scheduler's
+# tasks for its workers: each holds a part's Shard with its jobs and points, so the flow process
+# kept every part of a survey until 1,000 batches had passed (after a 1,000-image survey: 252
+# Shards and 1,008 jobs, about 10 MB; a second such survey doubled both). Nobody reads these logs
+# in a batch run; with none kept, nothing of a finished run stays.
+FLOW_PROCESS_SETTINGS = {"distributed.admin.low-level-log-length": 0}
 
 
 # Dask's housekeeping on a local cluster, slowed from its defaults: the scheduler and the nannies
@@ -154,7 +165,7 @@ def local_cluster(n_workers: int, threads_per_worker: int = 1) -> Any:
     # Set for this process, not for a ``with`` block: a nanny hands its worker a shallow copy of
     # this process's configuration, so a worker it restarts after a crash would get the
     # defaults back once a block had ended. Only Dask servers started here read these keys.
-    dask.config.set({**LOCAL_CLUSTER_SETTINGS, **NANNY_SETTINGS})
+    dask.config.set({**FLOW_PROCESS_SETTINGS, **LOCAL_CLUSTER_SETTINGS, **NANNY_SETTINGS})
     return LocalCluster(
         n_workers=n_workers,
         threads_per_worker=threads_per_worker,

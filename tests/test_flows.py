@@ -7,6 +7,7 @@ cheap (single member, 10 steps, optimised at 160 px) so the tests measure orches
 
 from __future__ import annotations
 
+import gc
 import importlib
 import os
 import pkgutil
@@ -23,12 +24,14 @@ import pytest
 from distributed import Client
 
 from plas.catalog import load_catalog
+from plas.stage_one import ImageJob
 from plas.store import parquet
 from plas.store.masks import MaskStore
 from plas_flows import propagate as propagate_module
 from plas_flows import runtime
 from plas_flows.params import PropagateParams
 from plas_flows.propagate import SHARDS_PER_SLOT, propagate_survey, shard_size
+from plas_flows.worker import Shard
 from support.suim import SUIM_CODES, SURVEY, add_images, ingest, stored, suim_names, write_catalog
 
 REPO = Path(__file__).resolve().parents[1]
@@ -91,6 +94,26 @@ def test_second_run_is_all_cache_hits_and_growth_recomputes_only_new(
     after = stored(catalog)
     assert {k: after[k] for k in written} == written
     assert_one_intact_mask_per_image(catalog)
+
+
+def test_the_flow_process_keeps_no_part_of_a_finished_propagation(
+    tmp_path, suim_dir, prefect_api, scheduler
+):
+    """Dask's message logs kept every part sent (its Shard with the jobs and their points) in
+    this process until 1,000 batches had passed, so its memory grew with the survey."""
+    catalog = write_catalog(tmp_path, suim_dir, n_images=4)
+    ingest(catalog)
+    assert propagate_survey(PropagateParams(catalog=str(catalog), survey=SURVEY)).computed == 4
+
+    def held() -> int:
+        gc.collect()
+        return sum(isinstance(o, Shard | ImageJob) for o in gc.get_objects())
+
+    # The scheduler forgets the parts' tasks a moment after the client releases them.
+    deadline = time.monotonic() + 30
+    while (count := held()) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert count == 0, f"{count} Shards and jobs are still held"
 
 
 def test_shards_grow_with_the_survey_in_whole_parts_and_stay_few():
