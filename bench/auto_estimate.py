@@ -45,17 +45,17 @@ import torch
 from plas.config import PropagationConfig
 from plas.engine.auto import (
     Candidate,
-    _full_resolution_features,
-    _mean_given,
-    _out_of_fold,
-    _split_classifiers,
     candidate_masks,
     clustered_standard_error,
     correct_per_image,
+    full_resolution_features,
+    mean_given,
     nested_choices,
+    out_of_fold,
     pick,
     point_ranks,
     sample_order,
+    split_classifiers,
 )
 from plas.engine.features import build_encoder
 from plas.engine.survey import fit_survey_classifier, point_features
@@ -106,8 +106,8 @@ def record_survey(
     images = [t.image for t in tiles]
     ranks = [point_ranks(p, t.name, config.auto.seed) for p, t in zip(points, tiles, strict=True)]
     folds, halves = [r % config.auto.folds for r in ranks], [r % 2 for r in ranks]
-    sources = [_full_resolution_features(image, config, encoder, "cpu") for image in images]
-    classifiers = _split_classifiers(sources, points, (folds, halves), config, num_classes, None)
+    sources = [full_resolution_features(image, config, encoder, "cpu") for image in images]
+    classifiers = split_classifiers(sources, points, (folds, halves), config, num_classes, None)
     candidates = [
         Candidate(rule, factor)
         for rule in config.auto.rules
@@ -116,7 +116,7 @@ def record_survey(
     ]
 
     def held_out(groups, index):
-        return _out_of_fold(
+        return out_of_fold(
             images, points, groups, candidates, config, encoder, "cpu", sources,
             classifiers and classifiers[index],
         )  # fmt: skip
@@ -184,7 +184,7 @@ def replay(record: SurveyRecord, max_images: int | None, num_classes: int) -> di
     winner, scored = pick(on_folds, truth, default, config.switch_margin, num_classes)
     chosen_per_image = nested_choices(on_folds, truth, default, config.switch_margin, num_classes)
     points_per_image = float(np.mean([t.size for t in truth]))
-    given, thinned = _mean_given(folds), _mean_given(halves)
+    given, thinned = mean_given(folds), mean_given(halves)
     reach = math.log(points_per_image / given) / math.log(given / thinned)
     flat_truth = np.concatenate(truth)
 

@@ -235,8 +235,8 @@ def choose_settings(
         raise ValueError("auto needs sampled images with two points or more each")
     ranks = [point_ranks(p, i, auto.seed) for p, i in zip(points, image_ids, strict=True)]
     folds, halves = [r % auto.folds for r in ranks], [r % 2 for r in ranks]
-    sources = [_full_resolution_features(image, config, encoder, device) for image in images]
-    classifiers = _split_classifiers(
+    sources = [full_resolution_features(image, config, encoder, device) for image in images]
+    classifiers = split_classifiers(
         sources, points, (folds, halves), config, num_classes, classifier_points
     )
     candidates = [
@@ -251,27 +251,25 @@ def choose_settings(
     default = default if default in candidates else candidates[0]
     truth = [p.classes for p in points]
 
-    def out_of_fold(
+    def held_out(
         groups: list[np.ndarray],
         chosen: list[Candidate],
-        split_classifiers: dict[int, SurveyClassifier] | None,
+        split: dict[int, SurveyClassifier] | None,
     ) -> dict[Candidate, list[np.ndarray]]:
-        return _out_of_fold(
-            images, points, groups, chosen, config, encoder, device, sources, split_classifiers
-        )
+        return out_of_fold(images, points, groups, chosen, config, encoder, device, sources, split)
 
-    predicted = out_of_fold(folds, candidates, classifiers and classifiers[0])
+    predicted = held_out(folds, candidates, classifiers and classifiers[0])
     winner, scored = pick(predicted, truth, default, auto.switch_margin, num_classes)
     nested = nested_choices(predicted, truth, default, auto.switch_margin, num_classes)
-    thinned = out_of_fold(halves, list(dict.fromkeys(nested)), classifiers and classifiers[1])
+    thinned = held_out(halves, list(dict.fromkeys(nested)), classifiers and classifiers[1])
     estimate = estimate_accuracy(
         [predicted[c][j] for j, c in enumerate(nested)],
         [thinned[c][j] for j, c in enumerate(nested)],
         truth,
         num_classes,
         points_per_image=float(np.mean([len(p) for p in points])),
-        given_per_image=_mean_given(folds),
-        thinned_per_image=_mean_given(halves),
+        given_per_image=mean_given(folds),
+        thinned_per_image=mean_given(halves),
         chosen=next(s for s in scored if s.candidate == winner),
     )
     return AutoChoice(
@@ -416,12 +414,14 @@ def clustered_standard_error(totals: np.ndarray, counts: np.ndarray) -> float:
     return float(np.sqrt(images / (images - 1) * np.sum((totals - ratio * counts) ** 2)) / total)
 
 
-def _mean_given(groups: Sequence[np.ndarray]) -> float:
-    """Points per image given to propagation, averaged over each image's held-out groups."""
+def mean_given(groups: Sequence[np.ndarray]) -> float:
+    """Points per image given to propagation, averaged over each image's held-out groups: the
+    density a held-out score is measured at. Public because ``bench/auto_estimate.py`` replays
+    the estimate from cached groups."""
     return float(np.mean([np.mean([np.sum(g != k) for k in np.unique(g)]) for g in groups]))
 
 
-def _split_classifiers(
+def split_classifiers(
     sources: Sequence[FullResolutionFeatures],
     points: Sequence[Points],
     splits: Sequence[Sequence[np.ndarray]],
@@ -432,7 +432,8 @@ def _split_classifiers(
     """For each split (a group per point of each image), the ``survey`` candidate's classifier
     per held-out group, fitted on the sampled images' points outside that group and
     ``classifier_points`` (never on the points it is scored on); None when ``survey`` is not a
-    candidate or some group's remaining points hold one class."""
+    candidate or some group's remaining points hold one class. Public because
+    ``bench/auto_estimate.py`` records the same held-out predictions as auto."""
     if "survey" not in config.auto.rules:
         return None
     # The sampled images' features, already computed for the rules: a second encoder pass
@@ -466,7 +467,7 @@ def _split_classifiers(
     return found
 
 
-def _out_of_fold(
+def out_of_fold(
     images: Sequence[np.ndarray],
     points: Sequence[Points],
     groups: Sequence[np.ndarray],
@@ -479,7 +480,8 @@ def _out_of_fold(
 ) -> dict[Candidate, list[np.ndarray]]:
     """Each candidate's class at every point of every image [P_i], predicted with the point's
     group held out and the image's other points given: one propagation per image, group and
-    conflict factor, which every rule of that factor re-labels."""
+    conflict factor, which every rule of that factor re-labels. Public because
+    ``bench/auto_estimate.py`` records the same held-out predictions as auto."""
     predicted = {c: [np.zeros(len(p), np.int64) for p in points] for c in candidates}
     factors = dict.fromkeys(c.conflict_factor for c in candidates)
     for i, (image, image_points, group) in enumerate(zip(images, points, groups, strict=True)):
@@ -527,7 +529,7 @@ def candidate_masks(
 ) -> dict[Candidate, np.ndarray]:
     """Each candidate's voted mask [H, W] from one propagation of ``given`` (candidates of one
     conflict factor): every rule re-labels the same segments, reading the image's features
-    ``source`` (:func:`_full_resolution_features`, computed once per image)."""
+    ``source`` (:func:`full_resolution_features`, computed once per image)."""
     factor_config = Candidate("similarity", candidates[0].conflict_factor).apply(config)
     result = propagate(image, given, factor_config, device=device, encoder=encoder)
     members = factor_config.active_members
@@ -545,10 +547,12 @@ def candidate_masks(
     return masks
 
 
-def _full_resolution_features(
+def full_resolution_features(
     image: np.ndarray, config: PropagationConfig, encoder: nn.Module, device: str | torch.device
 ) -> FullResolutionFeatures:
-    """The features the engine's rules read, as :func:`plas.propagate` computes them."""
+    """The features the engine's rules read, as :func:`plas.propagate` computes them, once per
+    image for every fold, half and candidate. Public because ``bench/auto_estimate.py`` records
+    the same held-out predictions as auto."""
     device = torch.device(device)
     engine = config.engine
     height, width = image.shape[:2]
