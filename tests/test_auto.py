@@ -10,7 +10,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-import plas.engine.auto as auto_module
+import plas.engine.auto.choice as choice_module
+import plas.engine.auto.held_out as held_out_module
 import plas.images
 import plas.labels.masks
 from plas.catalog import load_catalog
@@ -18,6 +19,7 @@ from plas.config import AutoConfig, EngineConfig, PropagationConfig
 from plas.engine.auto import (
     Candidate,
     Score,
+    choose_settings,
     estimate_accuracy,
     nested_choices,
     pick,
@@ -72,9 +74,9 @@ def test_auto_reads_only_the_survey_images_and_points_never_a_dense_mask(survey,
         ranked[image_id] = (points, ranks)
         return ranks
 
-    monkeypatch.setattr(auto_module, "point_ranks", spy_ranks)
+    monkeypatch.setattr(choice_module, "point_ranks", spy_ranks)
     propagations: list[tuple[set, set]] = []
-    predict = auto_module._held_out_predictions
+    predict = held_out_module._held_out_predictions
 
     def spy_predict(image, given, held, *args):
         propagations.append((
@@ -83,15 +85,15 @@ def test_auto_reads_only_the_survey_images_and_points_never_a_dense_mask(survey,
         ))  # fmt: skip
         return predict(image, given, held, *args)
 
-    monkeypatch.setattr(auto_module, "_held_out_predictions", spy_predict)
+    monkeypatch.setattr(held_out_module, "_held_out_predictions", spy_predict)
     fitted: list[int] = []
-    fit = auto_module.fit_survey_classifier
+    fit = held_out_module.fit_survey_classifier
 
     def spy_fit(features, classes, num_classes):
         fitted.append(classes.size)
         return fit(features, classes, num_classes)
 
-    monkeypatch.setattr(auto_module, "fit_survey_classifier", spy_fit)
+    monkeypatch.setattr(held_out_module, "fit_survey_classifier", spy_fit)
 
     choice = choose_jobs_settings(jobs, CONFIG, 8, encoder=build_encoder(ENGINE))
 
@@ -187,7 +189,7 @@ def test_two_points_are_one_each_side_and_too_few_points_are_refused():
     image = np.zeros((32, 32, 3), np.uint8)
     one = Points(np.array([1]), np.array([1]), np.array([0]))
     with pytest.raises(ValueError, match="two points"):
-        auto_module.choose_settings([image], [one], ["a"], CONFIG, 2, encoder=None)
+        choose_settings([image], [one], ["a"], CONFIG, 2, encoder=None)
 
 
 def _predictions(correct: list[list[int]], points: int = 20):
