@@ -41,6 +41,7 @@ from plas.engine.auto.candidates import Candidate, Score
 from plas.engine.auto.estimate import (
     Estimate,
     clustered_standard_error,
+    correct_per_image,
     estimate_accuracy,
 )
 from plas.engine.auto.held_out import (
@@ -189,11 +190,12 @@ def pick(
     images = range(len(truth)) if images is None else images
     if not images:
         return default, ()
-    truth_all = np.concatenate([truth[i] for i in images])
-    counts = np.array([truth[i].size for i in images], float)
+    truth_of = [truth[i] for i in images]
+    truth_all = np.concatenate(truth_of)
+    counts = np.array([t.size for t in truth_of], float)
 
     def correct(candidate: Candidate) -> np.ndarray:
-        return np.array([np.sum(predicted[candidate][i] == truth[i]) for i in images], float)
+        return correct_per_image([predicted[candidate][i] for i in images], truth_of)
 
     baseline = correct(default)
     scored = []
