@@ -46,6 +46,7 @@ from plas.config import PropagationConfig
 from plas.engine.auto import (
     Candidate,
     candidate_masks,
+    candidates_of,
     clustered_standard_error,
     correct_per_image,
     full_resolution_features,
@@ -108,12 +109,7 @@ def record_survey(
     folds, halves = [r % config.auto.folds for r in ranks], [r % 2 for r in ranks]
     sources = [full_resolution_features(image, config, encoder, "cpu") for image in images]
     classifiers = split_classifiers(sources, points, (folds, halves), config, num_classes, None)
-    candidates = [
-        Candidate(rule, factor)
-        for rule in config.auto.rules
-        for factor in config.auto.conflict_factors
-        if rule != "survey" or classifiers is not None
-    ]
+    candidates = candidates_of(config.auto, survey=classifiers is not None)
 
     def held_out(groups, index):
         return out_of_fold(

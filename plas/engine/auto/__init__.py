@@ -14,7 +14,7 @@ with. Only the points given to it are read: never a dense mask, never another su
   (:class:`Estimate`), and its standard errors with images as clusters
 """
 
-from plas.engine.auto.candidates import Candidate, Score
+from plas.engine.auto.candidates import Candidate, Score, candidates_of
 from plas.engine.auto.choice import AutoChoice, choose_settings, nested_choices, pick, sample_order
 from plas.engine.auto.estimate import (
     Estimate,
@@ -37,6 +37,7 @@ __all__ = [
     "Estimate",
     "Score",
     "candidate_masks",
+    "candidates_of",
     "choose_settings",
     "clustered_standard_error",
     "correct_per_image",

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from plas.config import MemberConfig, PropagationConfig
+from plas.config import AutoConfig, MemberConfig, PropagationConfig
 
 
 @dataclass(frozen=True)
@@ -29,6 +29,19 @@ class Candidate:
 
 def _scaled(member: MemberConfig, factor: float) -> MemberConfig:
     return member.model_copy(update={"conflict_weight": member.conflict_weight * factor})
+
+
+def candidates_of(auto: AutoConfig, *, survey: bool) -> list[Candidate]:
+    """Every rule x conflict factor of ``auto``, in its order (which
+    :func:`plas.engine.auto.choice.pick` breaks ties by), without the ``survey`` rule unless its
+    classifiers could be fitted (``survey``): one list for auto and for
+    ``bench/auto_estimate.py``, which records what auto would score."""
+    return [
+        Candidate(rule, factor)
+        for rule in auto.rules
+        for factor in auto.conflict_factors
+        if rule != "survey" or survey
+    ]
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,7 @@ import torch
 from torch import nn
 
 from plas.config import PropagationConfig
-from plas.engine.auto.candidates import Candidate, Score
+from plas.engine.auto.candidates import Candidate, Score, candidates_of
 from plas.engine.auto.estimate import (
     Estimate,
     clustered_standard_error,
@@ -130,12 +130,7 @@ def choose_settings(
     classifiers = split_classifiers(
         sources, points, (folds, halves), config, num_classes, classifier_points
     )
-    candidates = [
-        Candidate(rule, factor)
-        for rule in auto.rules
-        for factor in auto.conflict_factors
-        if rule != "survey" or classifiers is not None
-    ]
+    candidates = candidates_of(auto, survey=classifiers is not None)
     if not candidates:
         raise ValueError("no candidate left: 'survey' alone needs points of two classes")
     default = Candidate(auto.default_rule, auto.default_conflict_factor)
