@@ -50,11 +50,11 @@ from plas.engine.auto import (
     clustered_standard_error,
     correct_per_image,
     full_resolution_features,
+    hold_out_groups,
     mean_given,
     nested_choices,
     out_of_fold,
     pick,
-    point_ranks,
     sample_order,
     split_classifiers,
 )
@@ -105,8 +105,7 @@ def record_survey(
     tiles = [survey[i] for i in order]
     points = [points[i] for i in order]
     images = [t.image for t in tiles]
-    ranks = [point_ranks(p, t.name, config.auto.seed) for p, t in zip(points, tiles, strict=True)]
-    folds, halves = [r % config.auto.folds for r in ranks], [r % 2 for r in ranks]
+    folds, halves = hold_out_groups(points, [t.name for t in tiles], config.auto)
     sources = [full_resolution_features(image, config, encoder, "cpu") for image in images]
     classifiers = split_classifiers(sources, points, (folds, halves), config, num_classes, None)
     candidates = candidates_of(config.auto, survey=classifiers is not None)

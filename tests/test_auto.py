@@ -10,7 +10,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-import plas.engine.auto.choice as choice_module
 import plas.engine.auto.held_out as held_out_module
 import plas.images
 import plas.labels.masks
@@ -74,7 +73,7 @@ def test_auto_reads_only_the_survey_images_and_points_never_a_dense_mask(survey,
         ranked[image_id] = (points, ranks)
         return ranks
 
-    monkeypatch.setattr(choice_module, "point_ranks", spy_ranks)
+    monkeypatch.setattr(held_out_module, "point_ranks", spy_ranks)
     propagations: list[tuple[set, set]] = []
     predict = held_out_module._held_out_predictions
 

@@ -25,6 +25,7 @@ from plas.engine.auto.estimate import (
 from plas.engine.auto.held_out import (
     candidate_masks,
     full_resolution_features,
+    hold_out_groups,
     mean_given,
     out_of_fold,
     point_ranks,
@@ -43,6 +44,7 @@ __all__ = [
     "correct_per_image",
     "estimate_accuracy",
     "full_resolution_features",
+    "hold_out_groups",
     "mean_given",
     "nested_choices",
     "out_of_fold",

@@ -46,9 +46,9 @@ from plas.engine.auto.estimate import (
 )
 from plas.engine.auto.held_out import (
     full_resolution_features,
+    hold_out_groups,
     mean_given,
     out_of_fold,
-    point_ranks,
     split_classifiers,
 )
 from plas.engine.survey import MIN_POINTS, SurveyClassifier
@@ -124,8 +124,7 @@ def choose_settings(
     auto = config.auto
     if not images or any(len(p) < MIN_POINTS for p in points):
         raise ValueError("auto needs sampled images with two points or more each")
-    ranks = [point_ranks(p, i, auto.seed) for p, i in zip(points, image_ids, strict=True)]
-    folds, halves = [r % auto.folds for r in ranks], [r % 2 for r in ranks]
+    folds, halves = hold_out_groups(points, image_ids, auto)
     sources = [full_resolution_features(image, config, encoder, device) for image in images]
     classifiers = split_classifiers(
         sources, points, (folds, halves), config, num_classes, classifier_points

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from plas.config import PropagationConfig
+from plas.config import AutoConfig, PropagationConfig
 from plas.engine.auto.candidates import Candidate
 from plas.engine.ensemble import vote
 from plas.engine.features import (
@@ -44,6 +44,16 @@ def point_ranks(points: Points, image_id: str, seed: int) -> np.ndarray:
     ranks = np.empty(len(points), np.int64)
     ranks[order] = np.arange(len(points))
     return ranks
+
+
+def hold_out_groups(
+    points: Sequence[Points], image_ids: Sequence[str], auto: AutoConfig
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Each image's fold (of ``auto.folds``) and half of every point [P_i], from
+    :func:`point_ranks`: the groups the choice and the thinned score hold out in turn, for auto
+    and for ``bench/auto_estimate.py``, which records the same held-out predictions."""
+    ranks = [point_ranks(p, i, auto.seed) for p, i in zip(points, image_ids, strict=True)]
+    return [r % auto.folds for r in ranks], [r % 2 for r in ranks]
 
 
 def _subset(points: Points, index: np.ndarray) -> Points:
