@@ -107,7 +107,9 @@ def test_the_flow_process_keeps_no_part_of_a_finished_propagation(
 
     def held() -> int:
         gc.collect()
-        return sum(isinstance(o, Shard | ImageJob) for o in gc.get_objects())
+        # type(), not isinstance(): that asks every object for its __class__, and one of
+        # torch's deprecated objects warns when asked.
+        return sum(type(o) in (Shard, ImageJob) for o in gc.get_objects())
 
     # The scheduler forgets the parts' tasks a moment after the client releases them.
     deadline = time.monotonic() + 30
