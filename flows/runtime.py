@@ -192,14 +192,23 @@ def gpu_resources(client: Client) -> dict[str, float] | None:
     return {GPU_RESOURCE: 1} if has_gpu else None
 
 
+def task_slots(client: Client) -> list[str]:
+    """One worker address per thread of the cluster: where its tasks can run at once."""
+    workers = client.scheduler_info(n_workers=-1).get("workers", {})
+    return [
+        address
+        for address, info in sorted(workers.items())
+        for _ in range(int(info.get("nthreads", 1)))
+    ]
+
+
 def worker_slots() -> int:
     """How many Dask tasks the open cluster runs at once (threads over all workers); 1 when no
     cluster is open."""
     client = active_client()
     if client is None:
         return 1
-    workers = client.scheduler_info(n_workers=-1).get("workers", {})
-    return max(1, sum(int(info.get("nthreads", 1)) for info in workers.values()))
+    return max(1, len(task_slots(client)))
 
 
 def run_on_cluster(function: Callable[..., T], calls: Sequence[tuple[Any, ...]]) -> list[T]:
@@ -215,7 +224,9 @@ def run_on_cluster(function: Callable[..., T], calls: Sequence[tuple[Any, ...]])
 def run_from_task(function: Callable[..., T], calls: Sequence[tuple[Any, ...]]) -> list[T]:
     """:func:`run_on_cluster` for a function that itself runs on a worker (handed to plas as
     its ``map_calls``): it leaves the worker's task slot while it waits, so that slot works on
-    the calls too; outside a worker, one after another."""
+    the calls too; outside a worker, one after another. The calls are dealt out over the task
+    slots in turn, so a call per slot puts every slot to work: left to the scheduler, a worker
+    that finishes its first call quickly may take them all."""
     from distributed import get_worker, worker_client
 
     try:
@@ -223,7 +234,18 @@ def run_from_task(function: Callable[..., T], calls: Sequence[tuple[Any, ...]]) 
     except ValueError:  # not inside a Dask task
         return [function(*args) for args in calls]
     with worker_client() as client:
-        return client.gather([client.submit(function, *args, pure=False) for args in calls])
+        slots = task_slots(client)
+        futures = [
+            client.submit(
+                function,
+                *args,
+                pure=False,
+                workers=[slots[index % len(slots)]],
+                allow_other_workers=True,
+            )
+            for index, args in enumerate(calls)
+        ]
+        return client.gather(futures)
 
 
 def result_storage_location(storage_root: str) -> str:
