@@ -114,10 +114,11 @@ def propagate_shard(shard: Shard) -> list[ImageOutcome]:
     plugin = _plugin(shard)
     plugin.claim_threads()
     sink = SurveyStore(shard.store_root, shard.survey, shard.mask_attrs, shard.overwrite)
-    return propagate_jobs(
-        shard.jobs, shard.config, sink, encoder=plugin.encoder, device=plugin.device,
-        survey_classifier=shard.survey_classifier,
-    )  # fmt: skip
+    with sink.deferred_index():
+        return propagate_jobs(
+            shard.jobs, shard.config, sink, encoder=plugin.encoder, device=plugin.device,
+            survey_classifier=shard.survey_classifier,
+        )  # fmt: skip
 
 
 def choose_survey_settings(

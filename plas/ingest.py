@@ -510,28 +510,30 @@ class _MaskWriter:
 
     def __call__(self, items: list[tuple[_Target, Member]]) -> list[_StoredMask | Rejection]:
         """One result per item, in order: what was stored, or why the file was refused."""
-        store = MaskStore(self.root)
         results: list[_StoredMask | Rejection] = []
-        for target, item in items:
-            try:
-                mask = decode_mask(item.data, self.masks, self.original, self.remap, name=item.name)
-            except ImageError as error:
-                results.append(Rejection(self.masks.path, item.name, None, error.reason))
-                continue
-            if mask.shape != (target.height, target.width):
-                reason = (
-                    f"mask is {mask.shape[0]}x{mask.shape[1]} but image {target.name} is "
-                    f"{target.height}x{target.width}"
+        with MaskStore(self.root).deferred_index() as store:  # one index file per call
+            for target, item in items:
+                try:
+                    mask = decode_mask(
+                        item.data, self.masks, self.original, self.remap, name=item.name
+                    )
+                except ImageError as error:
+                    results.append(Rejection(self.masks.path, item.name, None, error.reason))
+                    continue
+                if mask.shape != (target.height, target.width):
+                    reason = (
+                        f"mask is {mask.shape[0]}x{mask.shape[1]} but image {target.name} is "
+                        f"{target.height}x{target.width}"
+                    )
+                    results.append(Rejection(self.masks.path, item.name, None, reason))
+                    continue
+                store.write(self.survey.id, target.image_id, mask, None, self.attrs, kind=self.kind)
+                drawn = (
+                    None
+                    if self.sample is None
+                    else sample_points(mask, self.sample.n, self.sample.seed)
                 )
-                results.append(Rejection(self.masks.path, item.name, None, reason))
-                continue
-            store.write(self.survey.id, target.image_id, mask, None, self.attrs, kind=self.kind)
-            drawn = (
-                None
-                if self.sample is None
-                else sample_points(mask, self.sample.n, self.sample.seed)
-            )
-            results.append(_StoredMask(target, item.uri, drawn))
+                results.append(_StoredMask(target, item.uri, drawn))
         return results
 
 

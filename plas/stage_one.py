@@ -10,6 +10,7 @@ PNGs (:class:`PngFolder`).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import time
 from collections.abc import Callable, Sequence
@@ -287,6 +288,11 @@ class SurveyStore:
     def write(self, job: ImageJob, image: np.ndarray, result: PropagationResult) -> None:
         attrs = {**self.attrs, "cache_key": job.key, "points": len(job.points)}
         self._store.write(self.survey, job.image_id, result.mask, result.agreement, attrs)
+
+    def deferred_index(self) -> contextlib.AbstractContextManager[MaskStore]:
+        """The index rows of the masks written inside leave together at the end (a part of a
+        few images on a worker: see :meth:`MaskStore.deferred_index`)."""
+        return self._store.deferred_index()
 
 
 def unstored_jobs(root: str, survey: str, jobs: Sequence[ImageJob]) -> list[ImageJob]:

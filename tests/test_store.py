@@ -308,3 +308,45 @@ def test_the_index_names_the_key_of_complete_masks_only(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert MaskStore(tmp_path).index(survey="reef")["cache_key"].isna().all()
     assert not MaskStore(tmp_path).has("reef", image_id(1))
+
+
+def index_files(root: Path, kind: str = "propagated") -> list[Path]:
+    return sorted((root / "catalog" / "mask_index" / f"kind={kind}").rglob("*.parquet"))
+
+
+def test_deferred_index_rows_leave_together_even_when_the_block_fails(tmp_path, monkeypatch):
+    """Inside the block the masks are complete and the rows wait; they leave as one file at
+    the end, including those of the writes before a failure; a nested block leaves it to the
+    outer one; and a rewrite still drops the old key at once, as outside the block."""
+    store = MaskStore(tmp_path)
+    mask, agreement = random_mask(2, (20, 30))
+    store.write("reef", image_id(9), mask, agreement, {"cache_key": "old"})
+    assert len(index_files(tmp_path)) == 1
+
+    def dies(*args, **kwargs):
+        raise OSError("disk gone")
+
+    with pytest.raises(OSError, match="disk gone"), store.deferred_index():
+        for seed in (1, 2):
+            with store.deferred_index():
+                store.write("reef", image_id(seed), mask, agreement, {"cache_key": f"key-{seed}"})
+        store.write("reef", image_id(9), mask, agreement, {"cache_key": "new"})
+        assert store.has("reef", image_id(1)) and store.has("reef", image_id(9))
+        during = store.index(survey="reef")
+        assert list(during["image_id"]) == [image_id(9)]  # the deferred rows are not out yet
+        assert during["cache_key"].isna().all()  # and the rewritten mask's old key is gone
+        assert len(index_files(tmp_path)) == 2  # the rewrite's invalidation, nothing deferred
+        monkeypatch.setattr(zarr.Group, "create_array", dies)
+        store.write("reef", image_id(3), mask, agreement, {"cache_key": "key-3"})
+    monkeypatch.undo()
+
+    assert len(index_files(tmp_path)) == 3  # one more file for the three deferred rows
+    index = MaskStore(tmp_path).index(survey="reef")
+    assert dict(zip(index["image_id"], index["cache_key"])) == {
+        image_id(1): "key-1",
+        image_id(2): "key-2",
+        image_id(9): "new",
+    }
+    assert not MaskStore(tmp_path).has("reef", image_id(3))
+    store.compact_index()
+    assert len(index_files(tmp_path)) == 1

@@ -20,8 +20,9 @@ image group ``complete: false``, writes both arrays, and only then sets ``comple
 attribute file is replaced atomically); readers refuse groups that are not complete.
 
 Beside the Zarr store, a Parquet index (``<root>/catalog/mask_index/kind=<kind>/survey=<id>/``,
-one small file per write, compacted by :meth:`MaskStore.compact_index`) maps image id to its
-location, so DuckDB/pandas can find masks without listing the store.
+one small file per write or per block of writes in :meth:`MaskStore.deferred_index`, compacted
+by :meth:`MaskStore.compact_index`) maps image id to its location, so DuckDB/pandas can find
+masks without listing the store.
 
 The store carries no consolidated Zarr metadata: it would sit in the root's ``zarr.json``, which
 every writer parses when it opens the store, so each write would cost time in proportion to the
@@ -32,6 +33,7 @@ in xarray or zarr with ``consolidated=False`` / ``use_consolidated=False``.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import json
 import re
@@ -47,7 +49,7 @@ import pyarrow.dataset as ds
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 import zarr
-from zarr.errors import ContainsGroupError
+from zarr.errors import ContainsArrayError, ContainsGroupError
 
 from plas.labels import IGNORE
 from plas.labels.labelset import LabelSet
@@ -127,9 +129,11 @@ class MaskStore:
         self._group: zarr.Group | None = None
         # Survey groups this instance has already made sure of (a write need not reopen them).
         self._surveys_ready: set[tuple[str, str, str]] = set()
+        # Index rows of completed writes inside deferred_index(), by (kind, survey).
+        self._deferred_rows: dict[tuple[str, str], list[pa.Table]] | None = None
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "_group": None, "_surveys_ready": set()}
+        return {**self.__dict__, "_group": None, "_surveys_ready": set(), "_deferred_rows": None}
 
     def __repr__(self) -> str:
         return f"MaskStore({self.root_uri!r})"
@@ -191,9 +195,10 @@ class MaskStore:
             if image_group.attrs.get("complete") is True:
                 # A rewrite: until it completes, the index must not name the old mask's key,
                 # or a run after a crash here would skip an incomplete image.
-                self._write_index_row(
-                    kind, survey, image_id, location, {**meta, "cache_key": None}, written_at
+                invalid = self._index_row(
+                    image_id, location, {**meta, "cache_key": None}, written_at
                 )
+                self._write_index_rows(kind, survey, invalid)
             if image_group.attrs.get("complete") is not False:
                 image_group.update_attributes({"complete": False})
             if agreement is None and "agreement" in image_group:
@@ -211,18 +216,38 @@ class MaskStore:
                 overwrite=True,
             )
         image_group.attrs.put({**meta, "complete": True})
-        self._write_index_row(kind, survey, image_id, location, meta, dt.datetime.now(dt.UTC))
+        row = self._index_row(image_id, location, meta, dt.datetime.now(dt.UTC))
+        if self._deferred_rows is None:
+            self._write_index_rows(kind, survey, row)
+        else:
+            self._deferred_rows.setdefault((kind, survey), []).append(row)
         return location
 
-    def _open_or_create_incomplete(self, path: str) -> tuple[zarr.Group, bool]:
-        """The image group at ``path`` and whether this call created it (marked incomplete)."""
+    @contextlib.contextmanager
+    def deferred_index(self) -> Iterator[MaskStore]:
+        """Inside, the index rows of completed writes wait, and leave as one Parquet file per
+        kind and survey at the end, also when the block raises: a file per mask cost about
+        1.2 ms of CPU, and a request on object storage. A crash inside loses rows, never masks:
+        an image without its row is simply computed again by the next run, as if unwritten."""
+        if self._deferred_rows is not None:  # already deferring: the outer block writes them
+            yield self
+            return
+        self._deferred_rows = {}
         try:
+            yield self
+        finally:
+            deferred, self._deferred_rows = self._deferred_rows, None
+            for (kind, survey), rows in deferred.items():
+                self._write_index_rows(kind, survey, pa.concat_tables(rows))
+
+    def _open_or_create_incomplete(self, path: str) -> tuple[zarr.Group, bool]:
+        """The image group at ``path`` and whether this call created it (marked incomplete).
+        Creating comes first: it checks for an existing node itself, so a new image (the
+        common case) costs one check, not a failed lookup and then that check."""
+        try:
+            return self.group.create_group(path, attributes={"complete": False}), True
+        except (ContainsGroupError, ContainsArrayError):  # written before, or a moment ago
             node = self.group[path]
-        except KeyError:
-            try:
-                return self.group.create_group(path, attributes={"complete": False}), True
-            except ContainsGroupError:  # another writer created it a moment ago
-                node = self.group[path]
         if not isinstance(node, zarr.Group):
             raise ValueError(f"{self.zarr_uri}/{path} is an array, not an image group")
         return node, False
@@ -256,10 +281,9 @@ class MaskStore:
             group.update_attributes({"labelset": labelset})
         self._surveys_ready.add(ready)
 
-    def _write_index_row(
-        self, kind: str, survey: str, image_id: str, location: str, meta: dict, written_at
-    ) -> None:
-        row = pa.table(
+    @staticmethod
+    def _index_row(image_id: str, location: str, meta: dict, written_at) -> pa.Table:
+        return pa.table(
             {
                 "image_id": [image_id],
                 "location": [location],
@@ -273,13 +297,16 @@ class MaskStore:
             },
             schema=INDEX_SCHEMA,
         )
+
+    def _write_index_rows(self, kind: str, survey: str, rows: pa.Table) -> None:
+        """One new index file for ``rows``, named after its first image."""
         fs, base = filesystem(self.index_uri)
         folder = f"{base}/kind={kind}/survey={survey}"
         fs.create_dir(folder, recursive=True)
         token = uuid.uuid4().hex
         temporary = f"{folder}/.tmp-{token}.parquet"
-        pq.write_table(row, temporary, filesystem=fs)
-        fs.move(temporary, f"{folder}/{image_id}-{token}.parquet")
+        pq.write_table(rows, temporary, filesystem=fs)
+        fs.move(temporary, f"{folder}/{rows['image_id'][0].as_py()}-{token}.parquet")
 
     def _image_group(self, survey: str, image_id: str, kind: str) -> zarr.Group | None:
         location = self.location(survey, image_id, kind)
