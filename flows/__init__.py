@@ -9,7 +9,12 @@ function, and :mod:`plas_flows.runtime` alone decides where things run (embedded
 a LocalCluster, a scheduler address or dask-cuda) and where cached results live.
 """
 
+import ctypes
 import os
+import platform
+
+M_ARENA_MAX = -8  # mallopt's parameter number (malloc.h)
+FLOW_MALLOC_ARENAS = 2
 
 # The embedded (serverless) mode starts a temporary Prefect server; on a busy laptop or CI runner
 # its default 20 s start-up allowance is too short. Set before Prefect reads its settings.
@@ -24,3 +29,11 @@ if "ARROW_DEFAULT_MEMORY_POOL" not in os.environ:
 
     os.environ["ARROW_DEFAULT_MEMORY_POOL"] = "system"
     pyarrow.set_memory_pool(pyarrow.system_memory_pool())  # pyarrow may be imported already
+
+# glibc gives each new thread a malloc arena of its own (up to 8 per core) and keeps what the
+# thread freed there; the flow process runs many threads (Prefect's task runs, Dask's client),
+# so its peak memory grew with the survey: a 1,000-image survey after an 8-image one added
+# 35, 35, 36 MB by default and 30, 29, 28 MB with two arenas (a fast engine, 2 workers). Capped
+# where this package is first imported; MALLOC_ARENA_MAX, read by glibc at start, wins if set.
+if "MALLOC_ARENA_MAX" not in os.environ and platform.libc_ver()[0] == "glibc":
+    ctypes.CDLL(None).mallopt(M_ARENA_MAX, FLOW_MALLOC_ARENAS)

@@ -118,6 +118,48 @@ def test_the_flow_process_keeps_no_part_of_a_finished_propagation(
     assert count == 0, f"{count} Shards and jobs are still held"
 
 
+ARENA_COUNT = """
+import ctypes, threading
+import plas_flows
+libc = ctypes.CDLL(None)
+libc.malloc.restype = libc.fopen.restype = ctypes.c_void_p
+libc.free.argtypes = libc.fclose.argtypes = [ctypes.c_void_p]
+libc.malloc_info.argtypes = [ctypes.c_int, ctypes.c_void_p]
+alive = threading.Barrier(7)
+def allocate():
+    libc.free(libc.malloc(4096))  # a thread's first malloc gives it an arena, a new one if allowed
+    alive.wait()
+    alive.wait()
+threads = [threading.Thread(target=allocate) for _ in range(6)]
+for thread in threads:
+    thread.start()
+alive.wait()
+report = libc.fopen(sys.argv[1].encode(), b"w")
+libc.malloc_info(0, report)
+libc.fclose(report)
+alive.wait()
+"""
+
+
+@pytest.mark.skipif(
+    sys.platform != "linux" or os.confstr("CS_GNU_LIBC_VERSION") is None, reason="needs glibc"
+)
+@pytest.mark.parametrize("user_setting, most", [(None, 2), ("16", 16)])
+def test_the_flow_process_caps_malloc_arenas_unless_the_user_set_them(tmp_path, user_setting, most):
+    """Six threads alive at once each get an arena of their own by default; after importing
+    plas_flows they share two, and a user's MALLOC_ARENA_MAX still decides."""
+    env = {k: v for k, v in os.environ.items() if k != "MALLOC_ARENA_MAX"}
+    if user_setting:
+        env["MALLOC_ARENA_MAX"] = user_setting
+    report = tmp_path / "malloc_info.xml"
+    script = "import sys\n" + ARENA_COUNT
+    subprocess.run([sys.executable, "-c", script, str(report)], env=env, check=True, timeout=120)
+    arenas = report.read_text().count("<heap nr=")
+    assert arenas <= most
+    if user_setting:
+        assert arenas > 2  # so the count above sees the arenas the cap prevents
+
+
 def test_shards_grow_with_the_survey_in_whole_parts_and_stay_few():
     assert shard_size(3, part_size=4, slots=2) == 4  # a small survey: one part per shard
     assert shard_size(64, part_size=4, slots=2) == 4  # 16 parts: one shard per part still
