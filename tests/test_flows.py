@@ -11,6 +11,7 @@ import gc
 import importlib
 import os
 import pkgutil
+import platform
 import signal
 import subprocess
 import sys
@@ -141,9 +142,7 @@ alive.wait()
 """
 
 
-@pytest.mark.skipif(
-    sys.platform != "linux" or os.confstr("CS_GNU_LIBC_VERSION") is None, reason="needs glibc"
-)
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="needs glibc's malloc")
 @pytest.mark.parametrize("user_setting, most", [(None, 2), ("16", 16)])
 def test_the_flow_process_caps_malloc_arenas_unless_the_user_set_them(tmp_path, user_setting, most):
     """Six threads alive at once each get an arena of their own by default; after importing
