@@ -91,16 +91,11 @@ def engine_alone(catalog_path: Path, batch_size: int) -> float:
 
 def through_flow(catalog_path: Path, warm_catalog: Path, workers: int) -> tuple[float, float]:
     """(wall seconds per image, engine seconds per image measured on the workers)."""
-    from distributed import Client
-
     from plas_flows import runtime
     from plas_flows.params import PropagateParams
     from plas_flows.propagate import propagate_survey
 
-    with (
-        runtime.local_cluster(workers) as cluster,
-        Client(cluster),  # keeps the cluster served while the flow runs
-    ):
+    with runtime.local_cluster(workers) as cluster:
         os.environ[runtime.SCHEDULER_ENV] = cluster.scheduler_address
         propagate_survey(
             PropagateParams(catalog=str(warm_catalog), survey=SURVEY, refresh_cache=True)

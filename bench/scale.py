@@ -99,8 +99,9 @@ def write_catalog(survey: Path, root: Path, workers: int) -> Path:
 
 
 def cpu_seconds() -> dict[str, float]:
-    """CPU seconds so far of this process (the flow, with the local Dask scheduler and nannies),
-    of Prefect's temporary server and of the Dask workers (all children of this process)."""
+    """CPU seconds so far of the flow (this process and the local Dask cluster's own, with the
+    scheduler and nannies), of Prefect's temporary server and of the Dask workers (all children
+    of this process)."""
     import psutil
 
     def used(process: psutil.Process) -> float:
@@ -112,8 +113,11 @@ def cpu_seconds() -> dict[str, float]:
         try:
             command = " ".join(child.cmdline())
             role = (
-                "server" if "uvicorn" in command else "workers" if "spawn_main" in command else ""
-            )
+                "server" if "uvicorn" in command
+                else "workers" if "spawn_main" in command
+                else "flow" if "plas_flows.cluster_process" in command
+                else ""
+            )  # fmt: skip
             if role:
                 totals[role] += used(child)
         except psutil.NoSuchProcess:
@@ -242,15 +246,10 @@ def main() -> None:
     print(f"archive of {grown} images made in {time.perf_counter() - started:.0f} s", flush=True)
     alone_before = engine_alone(archive, args.engine_images)
 
-    from distributed import Client
-
     from plas_flows import runtime
 
     rows = []
-    with (
-        runtime.local_cluster(args.workers) as cluster,
-        Client(cluster),
-    ):  # fmt: skip
+    with runtime.local_cluster(args.workers) as cluster:
         os.environ[runtime.SCHEDULER_ENV] = cluster.scheduler_address
         warm = write_catalog(subset(archive, work / "warm", 2), work / "warm-root", args.workers)
         run_pipeline(warm)  # workers import torch and build the encoder once, as in service

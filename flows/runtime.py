@@ -6,7 +6,7 @@
   ``compute.scheduler_address``) connects to an existing cluster (dask-cuda, dask-jobqueue,
   dask-kubernetes: see ``deploy/``); otherwise a ``LocalCUDACluster`` with one worker per GPU
   when GPUs and dask-cuda are present, else a ``LocalCluster`` of worker processes sized from
-  the catalog or the CPU count.
+  the catalog or the CPU count, run in a process of its own (:class:`LocalClusterProcess`).
 * Result storage: ``PLAS_RESULT_STORAGE`` or ``<storage root>/prefect-results``, a local
   folder or any fsspec URL.
 """
@@ -16,6 +16,8 @@ from __future__ import annotations
 import importlib.util
 import logging
 import os
+import subprocess
+import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -114,7 +116,7 @@ def dask_client(
         client = Client(cluster)
     else:
         cluster = local_cluster(plan.n_workers, plan.threads_per_worker)
-        client = Client(cluster)
+        client = Client(cluster.scheduler_address)
     _active_clients.append((client, plan))
     try:
         yield client
@@ -135,9 +137,9 @@ FLOW_PROCESS_SETTINGS = {"distributed.admin.low-level-log-length": 0}
 
 
 # Dask's housekeeping on a local cluster, slowed from its defaults: the scheduler and the nannies
-# live in the flow process, and at the defaults (a 20 ms event-loop tick per server, a system
+# share the machine with the workers, and at the defaults (a 20 ms event-loop tick per server, a system
 # monitor with disk counters every 500 ms, a memory check every 100 ms) an idle two-worker cluster
-# took 8 % of a core there, from the cores the workers compute on; 1.3 % with these settings.
+# took 8 % of a core, from the cores the workers compute on; 1.3 % with these settings.
 LOCAL_CLUSTER_SETTINGS = {
     "distributed.admin.tick.interval": "500ms",
     "distributed.admin.system-monitor.interval": "5s",
@@ -155,24 +157,53 @@ LOCAL_CLUSTER_SETTINGS = {
 NANNY_SETTINGS = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 
 
-def local_cluster(n_workers: int, threads_per_worker: int = 1) -> Any:
-    """A ``LocalCluster`` of worker processes on this machine, each worker's torch and BLAS
-    threads sized so that the workers do not oversubscribe the CPUs."""
-    import dask
-    from distributed import LocalCluster
+class LocalClusterProcess:
+    """A ``LocalCluster`` of worker processes on this machine, its scheduler and nannies in a
+    process of their own (:mod:`plas_flows.cluster_process`), each worker's torch and BLAS
+    threads sized so that the workers do not oversubscribe the CPUs.
 
-    threads = str(torch_threads_per_worker(n_workers))
-    # Set for this process, not for a ``with`` block: a nanny hands its worker a shallow copy of
-    # this process's configuration, so a worker it restarts after a crash would get the
-    # defaults back once a block had ended. Only Dask servers started here read these keys.
-    dask.config.set({**FLOW_PROCESS_SETTINGS, **LOCAL_CLUSTER_SETTINGS, **NANNY_SETTINGS})
-    return LocalCluster(
-        n_workers=n_workers,
-        threads_per_worker=threads_per_worker,
-        processes=True,
-        dashboard_address=None,
-        env={"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads},
-    )
+    In the flow process, the scheduler kept about 10 MB more per 1,000-image survey (freed
+    memory of its task bookkeeping that the allocator holds on to); out of it, the flow is a
+    client, as with a remote cluster. A context manager; the cluster stops with it, or when
+    this process dies."""
+
+    def __init__(self, n_workers: int, threads_per_worker: int = 1) -> None:
+        self._process = subprocess.Popen(
+            [sys.executable, "-m", "plas_flows.cluster_process", str(n_workers),
+             str(threads_per_worker)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        assert self._process.stdout is not None
+        self.scheduler_address = self._process.stdout.readline().strip()
+        if not self.scheduler_address:
+            code = self._process.wait()
+            raise RuntimeError(f"the local Dask cluster did not start (exit code {code})")
+
+    def close(self) -> None:
+        """Stop the cluster: its process ends when its standard input closes."""
+        if self._process.poll() is None:
+            assert self._process.stdin is not None
+            self._process.stdin.close()
+            try:
+                self._process.wait(timeout=CLUSTER_STOP_SECONDS)
+            except subprocess.TimeoutExpired:
+                self._process.kill()
+                self._process.wait()
+
+    def __enter__(self) -> LocalClusterProcess:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+CLUSTER_STOP_SECONDS = 60
+
+
+def local_cluster(n_workers: int, threads_per_worker: int = 1) -> LocalClusterProcess:
+    """Start a local cluster (see :class:`LocalClusterProcess`); connect with its
+    ``scheduler_address``."""
+    return LocalClusterProcess(n_workers, threads_per_worker)
 
 
 def active_client() -> Client | None:

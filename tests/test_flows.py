@@ -42,7 +42,7 @@ REPO = Path(__file__).resolve().parents[1]
 def cluster():
     with (
         runtime.local_cluster(2) as local,
-        Client(local) as client,
+        Client(local.scheduler_address) as client,
     ):
         yield local, client
 
@@ -339,9 +339,36 @@ def test_cluster_plan_follows_environment(monkeypatch):
     assert local.kind in {"local", "local-cuda"} and local.n_workers == 3
 
 
+def test_a_local_cluster_stops_with_the_process_that_started_it():
+    """The scheduler and nannies run in a process of their own: it must not outlive the flow
+    process, also when that one is killed and cannot close it."""
+    import psutil
+
+    script = (
+        "import time\nfrom plas_flows import runtime\n"
+        "with runtime.local_cluster(1) as cluster:\n"
+        "    print(cluster.scheduler_address, flush=True)\n    time.sleep(600)\n"
+    )
+    starter = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        assert starter.stdout is not None and starter.stdout.readline().startswith("tcp://")
+        (cluster,) = [
+            child
+            for child in psutil.Process(starter.pid).children()
+            if "plas_flows.cluster_process" in " ".join(child.cmdline())
+        ]
+        processes = [cluster, *cluster.children(recursive=True)]  # with the nannies' workers
+        assert len(processes) >= 2
+    finally:
+        starter.kill()
+        starter.wait()
+    _, alive = psutil.wait_procs(processes, timeout=60)
+    assert not alive, f"still running after the flow process died: {alive}"
+
+
 def test_local_cluster_workers_and_nannies_run_the_slowed_housekeeping(cluster, scheduler):
     """The settings reach the worker processes, a worker its nanny restarts after a crash too,
-    and the cluster's servers in this process; each worker gets its share of the CPUs,
+    and the scheduler in the cluster's own process; each worker gets its share of the CPUs,
     glibc's own memory thresholds and, as this process, Arrow's system allocator."""
     import dask
     import pyarrow
@@ -373,7 +400,10 @@ def test_local_cluster_workers_and_nannies_run_the_slowed_housekeeping(cluster, 
         time.sleep(0.2)
     assert_every_worker_has_them()
     tick = dask.utils.parse_timedelta(expected["distributed.admin.tick.interval"])
-    assert local.scheduler.periodic_callbacks["tick"].callback_time == 1000 * tick
+    scheduler_tick = client.run_on_scheduler(
+        lambda dask_scheduler: dask_scheduler.periodic_callbacks["tick"].callback_time
+    )
+    assert scheduler_tick == 1000 * tick
 
 
 def test_result_storage_local_default_and_url(tmp_path, monkeypatch, prefect_api):
