@@ -127,12 +127,12 @@ def dask_client(
             cluster.close()
 
 
-# Dask keeps the last 1,000 batches sent on each of its message streams, for debugging. In the
-# flow process those are the client's task submissions and, on a local cluster, the scheduler's
-# tasks for its workers: each holds a part's Shard with its jobs and points, so the flow process
-# kept every part of a survey until 1,000 batches had passed (after a 1,000-image survey: 252
-# Shards and 1,008 jobs, about 10 MB; a second such survey doubled both). Nobody reads these logs
-# in a batch run; with none kept, nothing of a finished run stays.
+# Dask keeps the last 1,000 batches sent on each of its message streams, for debugging: the
+# client's task submissions in the flow process and the scheduler's tasks for its workers. Each
+# holds a part's Shard with its jobs and points, so with the scheduler in the flow process, that
+# process kept every part of a survey until 1,000 batches had passed (after a 1,000-image survey:
+# 252 Shards and 1,008 jobs, about 10 MB; a second such survey doubled both). Nobody reads these
+# logs in a batch run; with none kept, nothing of a finished run stays in either process.
 FLOW_PROCESS_SETTINGS = {"distributed.admin.low-level-log-length": 0}
 
 
