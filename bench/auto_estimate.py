@@ -6,27 +6,30 @@ Each photo fold of ``bench/stage_one_cv.py`` (EilatMixx, photo-level folds) is a
 ``AutoConfig`` held out both ways auto holds points out (``folds`` groups, and halves), and at
 full density, and caches each candidate's held-out predictions and its confusion matrix per
 tile against the dense mask (``--cache``). The estimators are then replayed from the cache, so
-changing one costs no propagation:
+changing one costs no propagation, each at ``max_images`` 8 and 16 (every tile of a fold):
 
-- ``shipped``: :func:`plas.engine.auto.choose_settings` as shipped on the first ``max_images``
-  sampled tiles (the ``survey`` classifiers are fitted without the held-out group of every tile
+- ``power law, b 0.29 (shipped)``: :func:`plas.engine.auto.estimate_accuracy` on the cached
+  predictions (the ``survey`` classifiers were fitted without the held-out group of every tile
   of the fold, not only the sampled ones: a small difference);
-- the other rows: other density steps, replayed here; ``fair slope, >= 0`` is what
-  :func:`plas.engine.auto.estimate_accuracy` computes. Every row at ``max_images`` 8 and at
-  every tile of the fold.
+- ``power law, b (cv)``: the same law with the exponent measured on the other two folds' dense
+  masks (photo-level CV), the honest check of :data:`plas.engine.auto.DENSITY_EXPONENT`;
+- ``own slope``: the survey's own gain between half and all but a fold of its points, carried
+  on in log density (the estimate before the power law), and the same times a factor k fitted
+  on the other two folds;
+- ``no density step``: the fair score at the held-out density.
 
 The measured accuracy of a survey is the pixel accuracy, pooled over every tile of the fold, of
 the masks made with the setting auto chose (points are drawn uniformly over labelled pixels, so
-point and pixel accuracy estimate one number). A constant fitted here (``--fit``) is fitted on
-two folds and reported on the third.
+point and pixel accuracy estimate one number). ``draws`` is the mean error per point draw.
 
     python bench/auto_estimate.py --points 10,25 --draws 3 --max-side 345   # fill, then report
-    python bench/auto_estimate.py --points 10,25 --draws 2 --report-only    # reprint from the cache
+    python bench/auto_estimate.py --points 10,25 --draws 3 --report-only    # reprint from the cache
 
-Measured (2 draws x 3 folds, 345 px, AMD EPYC; 110-150 s per fold-survey on one thread): at 10
-points per image the winner-slope estimate was +4.2 +- 4.1 over the measured accuracy on 8
-images, +3.9 +- 4.0 with the fair slope, +1.0 +- 3.8 with the fair slope on every tile; at 25
-points -0.8 +- 6.9, -1.0 +- 6.9 and +0.4 +- 4.7.
+Measured (3 draws x 3 folds, 345 px, AMD EPYC; 110-250 s per fold-survey on one thread),
+estimate minus measured, mean +- std over the 9 fold-surveys [mean |error|]: at 10 points per
+image the shipped estimate is +5.0 +- 4.9 [5.7] on 8 images and +2.0 +- 3.4 [2.6] on 16 (the
+survey's own slope: +6.1 +- 7.1 [7.0] and +2.5 +- 4.5 [4.2]); at 25 points -0.8 +- 4.5 [3.4] and
+-0.1 +- 2.6 [2.2] (own slope: -0.8 +- 5.7 [4.5] and +0.9 +- 4.6 [3.9]).
 """
 
 from __future__ import annotations
@@ -44,11 +47,13 @@ import torch
 
 from plas.config import PropagationConfig
 from plas.engine.auto import (
+    DENSITY_EXPONENT,
     Candidate,
     candidate_masks,
     candidates_of,
     clustered_standard_error,
     correct_per_image,
+    estimate_accuracy,
     full_resolution_features,
     hold_out_groups,
     mean_given,
@@ -166,11 +171,12 @@ def fill(args: argparse.Namespace) -> None:
                 )
 
 
-def replay(record: SurveyRecord, max_images: int | None, num_classes: int) -> dict[str, object]:
-    """Every estimator on the first ``max_images`` tiles of ``record`` (all when None), with
-    the measured accuracy of the setting auto chose there (pooled over every tile)."""
+def replay(record: SurveyRecord, max_images: int, num_classes: int) -> dict[str, object]:
+    """Every estimator's inputs on the first ``max_images`` tiles of ``record``, the shipped
+    estimate (:func:`plas.engine.auto.estimate_accuracy`), and the measured accuracy of the
+    setting auto chose there (pooled over every tile)."""
     config = PropagationConfig().auto
-    sample = slice(None) if max_images is None else slice(max_images)
+    sample = slice(max_images)
     truth = record.truth[sample]
     folds, halves = record.folds[sample], record.halves[sample]
     on_folds = {c: v[sample] for c, v in record.predicted_folds.items()}
@@ -180,7 +186,6 @@ def replay(record: SurveyRecord, max_images: int | None, num_classes: int) -> di
     chosen_per_image = nested_choices(on_folds, truth, default, config.switch_margin, num_classes)
     points_per_image = float(np.mean([t.size for t in truth]))
     given, thinned = mean_given(folds), mean_given(halves)
-    reach = math.log(points_per_image / given) / math.log(given / thinned)
     flat_truth = np.concatenate(truth)
 
     def pooled(values: list[np.ndarray]) -> tuple[float, float]:
@@ -189,65 +194,89 @@ def replay(record: SurveyRecord, max_images: int | None, num_classes: int) -> di
 
     nested = [on_folds[c][j] for j, c in enumerate(chosen_per_image)]
     nested_thin = [on_halves[c][j] for j, c in enumerate(chosen_per_image)]
-    fair, fair_thin = pooled(nested), pooled(nested_thin)
-    own = pooled(on_folds[winner])
-    own_thin = pooled(on_halves[winner])
+    shipped = estimate_accuracy(
+        nested, nested_thin, truth, num_classes, points_per_image=points_per_image,
+        given_per_image=given, thinned_per_image=thinned,
+        chosen=next(s for s in scored if s.candidate == winner),
+    )  # fmt: skip
     counts = np.array([t.size for t in truth], float)
-    fair_correct = correct_per_image(nested, truth)
-    thin_correct = correct_per_image(nested_thin, truth)
     measured = scores(sum(record.confusion[winner]))
     per_tile = np.mean([scores(m).pa for m in record.confusion[winner]])
     return {
         "winner": winner,
         "measured": (measured.pa, measured.mpa),
         "measured_tile_mean": per_tile,
-        "fair": fair,
-        "fair_thin": fair_thin,
-        "own": own,
-        "own_thin": own_thin,
-        "reach": reach,
+        "shipped": shipped,
+        "fair": pooled(nested),
+        "fair_thin": pooled(nested_thin),
+        "reach": math.log(points_per_image / given) / math.log(given / thinned),
+        "left_log": math.log(given / points_per_image),
         "images": len(truth),
-        "se_fair": clustered_standard_error(fair_correct, counts),
-        "se_slope": clustered_standard_error(
-            (1 + reach) * fair_correct - reach * thin_correct, counts
-        ),
+        "se_fair": clustered_standard_error(correct_per_image(nested, truth), counts),
     }
 
 
-def estimators(r: dict[str, object], shrink: float = 1.0) -> dict[str, tuple[float, float]]:
-    """(accuracy, class recall) by estimator name, from one :func:`replay`."""
+def estimators(
+    r: dict[str, object], shrink: float = 1.0, exponent: float = DENSITY_EXPONENT
+) -> dict[str, tuple[float, float]]:
+    """(accuracy, class recall) by estimator name, from one :func:`replay`: the shipped power
+    law, the same law with ``exponent`` (fitted on other folds), the survey's own slope in log
+    density (the estimate before the power law), without and with a CV factor ``shrink``, and
+    no density step."""
     reach = r["reach"]
 
-    def step(base, high, low, clip=True, k=1.0):
-        out = []
-        for b, h, lo in zip(base, high, low, strict=True):
-            gain = k * reach * (h - lo)
-            out.append(min(1.0, b + (max(0.0, gain) if clip else gain)))
-        return tuple(out)
+    def slope(k: float = 1.0) -> tuple[float, ...]:
+        return tuple(
+            min(1.0, h + max(0.0, k * reach * (h - lo)))
+            for h, lo in zip(r["fair"], r["fair_thin"], strict=True)
+        )
 
+    left = math.exp(exponent * r["left_log"])
     return {
-        "shipped (winner slope)": step(r["fair"], r["own"], r["own_thin"]),
+        f"power law, b {DENSITY_EXPONENT:g} (shipped)": (
+            r["shipped"].accuracy,
+            r["shipped"].class_recall,
+        ),
+        "power law, b (cv)": tuple(1 - left * (1 - v) for v in r["fair"]),
+        "own slope, >= 0 (before)": slope(),
+        "own slope x k (cv)": slope(shrink),
         "no density step": tuple(r["fair"]),
-        "fair slope, >= 0": step(r["fair"], r["fair"], r["fair_thin"]),
-        "fair slope": step(r["fair"], r["fair"], r["fair_thin"], clip=False),
-        "fair slope x k (cv)": step(r["fair"], r["fair"], r["fair_thin"], k=shrink),
     }
 
 
 def fit_shrink(train: list[dict[str, object]], shrinks: np.ndarray) -> float:
-    """The factor on the fair slope with the least mean |error| on ``train`` (other folds)."""
+    """The factor on the survey's own slope with the least mean |error| on ``train`` (other
+    folds)."""
 
     def loss(k: float) -> float:
         return float(np.mean([
-            abs(estimators(r, k)["fair slope x k (cv)"][0] - r["measured"][0]) for r in train
+            abs(estimators(r, k)["own slope x k (cv)"][0] - r["measured"][0]) for r in train
         ]))  # fmt: skip
 
     return float(min(shrinks, key=loss))
 
 
+def dense_exponents(replays: dict[tuple[int, int, int], dict[str, object]]) -> dict[int, float]:
+    """``b`` in error ~ (points per image)^-b per photo fold, mean over draws, from the measured
+    pixel error of the chosen setting at the lowest and highest count (what
+    :data:`plas.engine.auto.DENSITY_EXPONENT` quotes); empty with one count."""
+    counts = sorted({k[0] for k in replays})
+    low, high = counts[0], counts[-1]
+    found: dict[int, list[float]] = {}
+    for count, draw, fold in replays:
+        if count == low and (high, draw, fold) in replays and high > low:
+            error_low = 1 - replays[low, draw, fold]["measured"][0]
+            error_high = 1 - replays[high, draw, fold]["measured"][0]
+            found.setdefault(fold, []).append(
+                math.log(error_low / error_high) / math.log(high / low)
+            )
+    return {fold: float(np.mean(values)) for fold, values in found.items()}
+
+
 def report(args: argparse.Namespace) -> None:
     """The error table: estimate - measured per estimator and sample size, mean +- std over the
-    fold-surveys of every draw, mean |error|; the shrink k is fitted on the other folds."""
+    fold-surveys of every draw, mean |error|; the shrink k and the exponent b of the cv rows are
+    fitted on the other folds."""
     num_classes = len(read_labelset(args.data / "eilatmixx" / "legend.txt", "index_names"))
     records = {}
     for path in sorted(args.cache.glob(f"side{args.max_side}-*.pkl")):
@@ -255,9 +284,21 @@ def report(args: argparse.Namespace) -> None:
         if count in args.counts and draw < args.draws:
             records[count, draw, fold] = pickle.loads(path.read_bytes())
     shrinks = np.round(np.arange(0.0, 2.01, 0.1), 2)
-    rows: dict[tuple[str, str], dict[int, str]] = {}
-    for images_label, max_images in (("8", 8), ("all", None)):
+    rows: dict[tuple[str, int], dict[int, str]] = {}
+    for max_images in (8, 16):
         replays = {k: replay(v, max_images, num_classes) for k, v in records.items()}
+        by_fold = dense_exponents(replays)
+        exponents = {
+            fold: float(np.mean([b for f, b in by_fold.items() if f != fold]))
+            if len(by_fold) > 1
+            else DENSITY_EXPONENT
+            for fold in {k[2] for k in replays}
+        }
+        print(
+            f"max_images {max_images}: b from the dense masks by fold "
+            + ", ".join(f"{f}: {b:.3f}" for f, b in sorted(by_fold.items()))
+            + f"; all folds {np.mean(list(by_fold.values()) or [math.nan]):.3f}"
+        )
         for count in args.counts:
             keys = [k for k in replays if k[0] == count]
             if not keys:
@@ -271,32 +312,37 @@ def report(args: argparse.Namespace) -> None:
             covered = []
             for key in keys:
                 r = replays[key]
-                for name, (acc, rec) in estimators(r, fitted[key[2]]).items():
+                for name, (acc, rec) in estimators(r, fitted[key[2]], exponents[key[2]]).items():
                     errors.setdefault(name, []).append(100 * (acc - r["measured"][0]))
                     recall_errors.setdefault(name, []).append(100 * (rec - r["measured"][1]))
-                estimate = estimators(r)["fair slope"][0]
-                covered.append(abs(estimate - r["measured"][0]) <= 2 * r["se_slope"])
+                shipped = r["shipped"]
+                covered.append(abs(shipped.accuracy - r["measured"][0]) <= 2 * shipped.accuracy_se)
             for name, values in errors.items():
-                rows.setdefault((name, images_label), {})[count] = (
+                by_draw = [
+                    np.mean([v for k, v in zip(keys, values, strict=True) if k[1] == draw])
+                    for draw in sorted({k[1] for k in keys})
+                ]
+                rows.setdefault((name, max_images), {})[count] = (
                     f"{np.mean(values):+5.1f} ±{np.std(values):4.1f} |{np.mean(np.abs(values)):4.1f}|"
-                    f" r{np.mean(recall_errors[name]):+5.1f}"
+                    f" r{np.mean(recall_errors[name]):+5.1f} draws "
+                    + "/".join(f"{d:+.1f}" for d in by_draw)
                 )
             info = [replays[k] for k in keys]
             print(
-                f"{count} points, max_images {images_label}: {len(keys)} surveys; "
+                f"{count} points, max_images {max_images}: {len(keys)} surveys; "
                 f"images {np.mean([r['images'] for r in info]):.1f}; se fair "
-                f"{100 * np.mean([r['se_fair'] for r in info]):.1f}, se with slope "
-                f"{100 * np.mean([r['se_slope'] for r in info]):.1f}; +-2 se covers "
-                f"{np.mean(covered):.0%}; k per fold {fitted}; measured tile-mean - pooled "
+                f"{100 * np.mean([r['se_fair'] for r in info]):.1f}, shipped se "
+                f"{100 * np.mean([r['shipped'].accuracy_se for r in info]):.1f}; shipped +-2 se "
+                f"covers {np.mean(covered):.0%}; k per fold {fitted}; measured tile-mean - "
+                f"pooled "
                 f"{100 * np.mean([r['measured_tile_mean'] - r['measured'][0] for r in info]):+.1f};"
                 f" chose "
                 + ", ".join(f"{c.rule} {c.conflict_factor:g}" for c in (r["winner"] for r in info))
             )
-    print(f"{'estimator':<26}{'images':>7}" + "".join(f"{c:>30}" for c in args.counts))
-    for (name, images_label), cells in rows.items():
+    print(f"{'estimator':<28}{'images':>7}" + "".join(f"{c:>46}" for c in args.counts))
+    for (name, max_images), cells in rows.items():
         print(
-            f"{name:<26}{images_label:>7}"
-            + "".join(f"{cells.get(c, '-'):>30}" for c in args.counts)
+            f"{name:<28}{max_images:>7}" + "".join(f"{cells.get(c, '-'):>46}" for c in args.counts)
         )
 
 

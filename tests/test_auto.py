@@ -16,6 +16,7 @@ import plas.labels.masks
 from plas.catalog import load_catalog
 from plas.config import AutoConfig, EngineConfig, PropagationConfig
 from plas.engine.auto import (
+    DENSITY_EXPONENT,
     Candidate,
     Score,
     choose_settings,
@@ -156,6 +157,10 @@ def test_scores_are_the_engine_own_masks_and_the_choice_is_deterministic(survey)
     assert choice.default == default.candidate and default.lead == 0
     winner = next(s for s in choice.scores if s.candidate == choice.chosen)
     assert winner is default or winner.lead >= 2 * winner.lead_se > 0
+    estimate = choice.estimate  # the fair score carried to the survey's density by the law
+    left = (estimate.given_per_image / estimate.points_per_image) ** DENSITY_EXPONENT
+    assert estimate.given_per_image == 18 and estimate.points_per_image == 24
+    assert estimate.accuracy == pytest.approx(1 - left * (1 - estimate.accuracy_given))
 
     again = choose_jobs_settings(jobs, config, 8, encoder=encoder)
     assert {**again.to_json(), "seconds": 0} == {**choice.to_json(), "seconds": 0}
@@ -222,27 +227,61 @@ def test_the_fair_estimate_scores_each_image_with_what_the_others_chose():
     assert pick(predicted, truth, default, 0.0, 2)[0] == lucky  # what it would claim instead
 
 
-def test_the_estimate_carries_the_fair_score_by_its_own_gain_in_log_density():
-    """The slope comes from the fair (nested) score at two densities on the same points, so the
-    winner's lucky score (0.95 here) moves nothing; its noise widens the standard error."""
+def test_the_estimate_carries_the_fair_score_by_a_power_law_in_density():
+    """The fair (nested) score's error rate shrinks by (given / full) ** DENSITY_EXPONENT: the
+    winner's lucky score (0.95 here) and the survey's own thinned score move nothing, the
+    standard error shrinks by the same factor, and the step is smaller for better masks."""
     truth = [np.ones(20, np.int64)] * 4
     lucky = Score(Candidate("graph", 1.0), 0.95, 0.95)
     density = {"points_per_image": 24, "given_per_image": 18, "thinned_per_image": 12}
     fair, thinned = _predictions([15, 16, 14, 15]), _predictions([13, 15, 14, 14])
     estimate = estimate_accuracy(fair, thinned, truth, 2, chosen=lucky, **density)
-    reach = math.log(24 / 18) / math.log(18 / 12)
+    left = 0.75**DENSITY_EXPONENT
     assert estimate.accuracy_given == 0.75 and estimate.accuracy_thinned == 0.7
-    assert estimate.accuracy == pytest.approx(0.75 + 0.05 * reach)
+    assert estimate.accuracy == pytest.approx(1 - 0.25 * left)
     assert estimate.accuracy_chosen == 0.95  # reported, not used
-    flat = estimate_accuracy(fair, fair, truth, 2, chosen=lucky, **density)
-    assert flat.accuracy == 0.75 and 0 < flat.accuracy_se < estimate.accuracy_se
-    worse = estimate_accuracy(fair, _predictions([17] * 4), truth, 2, chosen=lucky, **density)
-    assert worse.accuracy == 0.75  # fewer points scored better: no correction
-    capped = estimate_accuracy(
-        _predictions([20] * 4), _predictions([10] * 4), truth, 2, chosen=lucky,
-        points_per_image=300, given_per_image=225, thinned_per_image=150,
-    )  # fmt: skip
-    assert capped.accuracy == 1.0
+    steep = estimate_accuracy(fair, _predictions([5] * 4), truth, 2, chosen=lucky, **density)
+    assert steep.accuracy == estimate.accuracy  # the survey's own slope is not read
+    unscaled = estimate_accuracy(fair, fair, truth, 2, chosen=lucky, **density, exponent=0.0)
+    assert unscaled.accuracy == 0.75
+    assert unscaled.accuracy_se > 0
+    assert estimate.accuracy_se == pytest.approx(left * unscaled.accuracy_se)
+    better = estimate_accuracy(_predictions([18] * 4), thinned, truth, 2, chosen=lucky, **density)
+    assert 0 < better.accuracy - 0.9 < estimate.accuracy - 0.75  # less error left to remove
+    perfect = estimate_accuracy(_predictions([20] * 4), thinned, truth, 2, chosen=lucky, **density)
+    assert perfect.accuracy == 1.0
+
+
+def test_the_density_exponent_describes_the_dense_masks_of_the_shared_tiles(eilat_dir):
+    """DENSITY_EXPONENT is a measurement, so it is checked against one: the default engine's
+    pixel error against EilatMixx's dense masks, from 10 and from 25 sampled points per tile,
+    pooled over one tile of each of the 12 photos, falls by about (25 / 10) ** -DENSITY_EXPONENT."""
+    from plas.labels.labelset import read_labelset
+    from plas.labels.masks import read_index_mask, sample_points
+    from plas.report.benchmark import downscale_pair
+
+    num_classes = len(read_labelset(eilat_dir / "legend.txt", "index_names"))
+    first_of_photo = {}  # a photo's tiles share the first 10 characters of their name
+    for path in sorted((eilat_dir / "images").glob("*.png")):
+        first_of_photo.setdefault(path.name[:10], path.name)
+    tiles = list(first_of_photo.values())
+    config = PropagationConfig()
+    encoder = build_encoder(config.engine)
+    errors = {}
+    for count in (10, 25):
+        total = np.zeros((num_classes, num_classes + 1), np.int64)
+        for seed, name in enumerate(tiles):
+            image, mask = downscale_pair(
+                read_image(eilat_dir / "images" / name),
+                read_index_mask(eilat_dir / "labels" / name),
+                345,
+            )
+            points = sample_points(mask, count, seed=seed)
+            predicted = propagate(image, points, config, encoder=encoder).mask
+            total += confusion_matrix(predicted, mask, num_classes)
+        errors[count] = 1 - scores(total).pa
+    exponent = math.log(errors[10] / errors[25]) / math.log(25 / 10)
+    assert abs(exponent - DENSITY_EXPONENT) < 0.15
 
 
 def test_the_standard_error_counts_images_not_points():

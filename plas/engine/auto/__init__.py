@@ -17,6 +17,7 @@ with. Only the points given to it are read: never a dense mask, never another su
 from plas.engine.auto.candidates import Candidate, Score, candidates_of
 from plas.engine.auto.choice import AutoChoice, choose_settings, nested_choices, pick, sample_order
 from plas.engine.auto.estimate import (
+    DENSITY_EXPONENT,
     Estimate,
     clustered_standard_error,
     correct_per_image,
@@ -33,6 +34,7 @@ from plas.engine.auto.held_out import (
 )
 
 __all__ = [
+    "DENSITY_EXPONENT",
     "AutoChoice",
     "Candidate",
     "Estimate",

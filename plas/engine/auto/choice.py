@@ -21,8 +21,8 @@ of 3 photo folds a survey of about 16 tiles, one CPU thread on a shared 2-core m
 per survey at 10 points per image (the earlier quarter held out once: 72 s). Auto scored 32.6 +-
 1.2 mIoU, as ``similarity`` (32.6 +- 1.4; the earlier auto, best score on a quarter held out
 once, 28.2 +- 1.8);
-it switched in 2 of 9 surveys, both times to ``survey``. The estimate's figures from the same
-run are in :mod:`plas.engine.auto.estimate`.
+it switched in 2 of 9 surveys, both times to ``survey``. How close the estimate comes is in
+:mod:`plas.engine.auto.estimate` (``bench/auto_estimate.py``).
 """
 
 from __future__ import annotations

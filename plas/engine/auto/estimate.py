@@ -5,32 +5,39 @@ The same held-out points give the accuracy the survey's masks can expect (:class
 but not as the winner's own score, which keeps the luck that made it win. The fair score is
 nested: each sampled image is scored with the setting the same rule chooses on the other
 sampled images (leave one image out), so no point both chooses and scores; it measures the
-choosing procedure, which is what the survey's masks get. It is measured at a lower density than
-the run's (a fold is held out), so each sampled image is also scored, under the same setting and
-on the same points, from half of its points (each half held out in turn), and the fair score is
-carried to the full density by its own gain per step of log(points per image) between the two:
-accuracy grows about linearly in log density over 10-300 points (issue 16's table: 33, 42, 64,
-75 mIoU at 10, 25, 100, 300). The slope is the fair score's, not the winner's: the winner's own
-held-out score is a maximum over the candidates on those very points, and its gain over its
-thinned score carried that luck into the estimate (the earlier estimate, +6.8 points over the
-measured accuracy at 10 points per image, owed +4.4 of it to that step). The gain is taken as no
-less than 0 (more points do not make masks worse on average) and the result is capped at 1. The
-estimate carries its standard error (fair score and slope together), with images as clusters.
+choosing procedure, which is what the survey's masks get.
 
-Measured (``bench/stage_one_cv.py --auto --points 10 --draws 3 --max-side 345``, the run
-:mod:`plas.engine.auto.choice` quotes): the estimate came out +6.8 +- 7.0 points over the pixel
-accuracy measured on the dense masks (mean absolute error 7.2; before, +9.2 and 12.3), with a
-standard error of 7.2 on 80 held-out points in 8 images: the fair score at the given density
-alone is +2.4 off (mean absolute error 4.4), and the density step, measured between 5 and 7.5
-points per image on those 80 points, adds the rest. Per survey the estimate cannot be closer
-than its standard error; more sampled images would narrow it. Those figures are the earlier
-estimate's (the winner's slope); ``bench/auto_estimate.py`` replays both from one cache of
-held-out and dense scores per fold-survey.
+The fair score is measured at a lower density than the run's (a fold of each image's points is
+held out: 7.5 of 10 points per image given, at 4 folds), so it is carried to the full density
+by a fixed law: the masks' error rate falls as a power of the points per image, error ~
+density^-b, so ``accuracy = 1 - (1 - fair) * (given / full) ** b`` (and the same for mean class
+recall). ``b`` is :data:`DENSITY_EXPONENT`, measured on the dense masks, not on the survey: the
+survey's own gain between two densities (each sampled image also scored from half of its
+points, ``accuracy_thinned``) is reported but not used, because on 80-160 held-out points it is
+noisier than the gain it would measure (on the CV folds below: 12 +- 8 points per unit of log
+density, against 9.5 +- 1.8 on the dense masks), and it added that noise and a bias to every
+estimate. A power of the error, not a straight line in log density, so the step shrinks as a
+survey's masks get better. The standard error is the fair score's (images as clusters), scaled
+by the same factor; it leaves out the exponent's own uncertainty (+-0.06, which moves a step of
+3 points by about 0.6 at 10 points per image).
+
+Measured (``bench/auto_estimate.py --points 10,25 --draws 3 --report-only``, EilatMixx, 3 photo
+folds x 3 point draws = 9 fold-surveys per count, 345 px), estimate minus the pixel accuracy of
+the chosen setting's masks against the dense masks, mean +- std over the 9, mean |error| in
+brackets, ``b`` fitted on the other two folds' dense masks (photo-level CV):
+
+    density step, max_images     10 points per image     25 points per image
+    survey's own slope, 8        +6.1 +- 7.1 (7.0)       -0.8 +- 5.7 (4.5)
+    power law, b, 8              +5.0 +- 4.8 (5.7)       -0.8 +- 4.4 (3.4)
+    survey's own slope, 16       +2.5 +- 4.5 (4.2)       +0.9 +- 4.6 (3.9)
+    power law, b, 16             +2.0 +- 3.3 (2.7)       -0.1 +- 2.6 (2.2)
+
+Per survey the estimate cannot be closer than its standard error (4-7 points on 80-160 held-out
+points); more sampled images narrow it (``AutoConfig.max_images``).
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -39,18 +46,27 @@ import numpy as np
 from plas.engine.auto.candidates import Candidate, Score
 from plas.metrics import confusion_matrix, scores
 
+DENSITY_EXPONENT = 0.29
+"""``b`` in error ~ (points per image)^-b: the pixel error of the masks of auto's chosen setting
+against the dense masks, at 10 and 25 points per image, log(error_10 / error_25) / log(2.5),
+mean over 3 photo folds x 3 point draws of EilatMixx at 345 px (0.29 +- 0.06; 0.25-0.33 by fold;
+``bench/auto_estimate.py`` prints it). Measured between 10 and 25 points per image and used for
+any density: the step it gives is short (given / full is 3/4 at 4 folds), so an exponent off by
+0.1 moves the estimate by about 1 point at 60 % accuracy."""
+
 
 @dataclass(frozen=True)
 class Estimate:
     """Accuracy and mean class recall the survey's masks can expect at ``points_per_image``.
 
     ``accuracy_given`` is the fair score at ``given_per_image``: each sampled image scored with
-    the setting chosen on the other images, so no point both chooses and scores.
-    ``accuracy_thinned`` is the same fair score (same images, same settings, same points scored)
-    from half of each image's points; the two give the slope in log density that carries the
-    fair score to the full density. ``accuracy_chosen`` is the winner's own held-out score,
-    reported only (optimistic: it won on those points). ``accuracy_se`` is the standard error
-    of ``accuracy`` (fair score and slope together), images as clusters."""
+    the setting chosen on the other images, so no point both chooses and scores; ``accuracy``
+    carries it to ``points_per_image`` by :data:`DENSITY_EXPONENT`. ``accuracy_thinned`` is the
+    same fair score (same images, settings and points) from half of each image's points,
+    reported only: the survey's own gain between the two densities, too noisy to carry the
+    estimate. ``accuracy_chosen`` is the winner's own held-out score, reported only
+    (optimistic: it won on those points). ``accuracy_se`` is the standard error of
+    ``accuracy``, images as clusters."""
 
     points_per_image: float
     given_per_image: float
@@ -76,30 +92,20 @@ def estimate_accuracy(
     given_per_image: float,
     thinned_per_image: float,
     chosen: Score,
+    exponent: float = DENSITY_EXPONENT,
 ) -> Estimate:
-    """Scores at ``points_per_image`` from the nested held-out predictions per image at two
-    densities (``fair`` at ``given_per_image``, ``fair_thinned`` at ``thinned_per_image``, each
-    image under the same setting, chosen on the other images): the fair score plus its own gain
-    per log step of density, taken as at least 0; at most 1. ``chosen`` (the winner's own
-    held-out score) is only reported. The standard error is that of the whole estimate, fair
-    score and slope together, with images as clusters."""
-    if given_per_image > thinned_per_image:
-        reach = math.log(points_per_image / given_per_image) / math.log(
-            given_per_image / thinned_per_image
-        )
-    else:  # one point per image in both: no slope to measure
-        reach = 0.0
+    """Scores at ``points_per_image`` from the nested held-out predictions per image (``fair`` at
+    ``given_per_image``, each image under the setting chosen on the other images): the error
+    rate of the fair score (and of its mean class recall) times (given / full) ** ``exponent``.
+    ``fair_thinned`` (at ``thinned_per_image``) and ``chosen`` (the winner's own held-out score)
+    are only reported. The standard error is the fair score's, images as clusters, times the
+    same factor."""
     flat = np.concatenate(truth)
     high = _score(chosen.candidate, np.concatenate(fair), flat, num_classes)
     low = _score(chosen.candidate, np.concatenate(fair_thinned), flat, num_classes)
-
-    def at_full(value: float, below: float) -> float:
-        return min(1.0, value + reach * max(0.0, value - below))
-
-    right, right_thinned = correct_per_image(fair, truth), correct_per_image(fair_thinned, truth)
+    # The share of the error left at full density; never above 1 (more points, no worse masks).
+    left = min(1.0, given_per_image / points_per_image) ** exponent
     counts = np.array([t.size for t in truth], float)
-    if high.accuracy > low.accuracy:  # the slope is used: its noise is the estimate's too
-        right = (1 + reach) * right - reach * right_thinned
     return Estimate(
         points_per_image=points_per_image,
         given_per_image=given_per_image,
@@ -110,9 +116,9 @@ def estimate_accuracy(
         recall_chosen=chosen.class_recall,
         accuracy_thinned=low.accuracy,
         recall_thinned=low.class_recall,
-        accuracy=at_full(high.accuracy, low.accuracy),
-        class_recall=at_full(high.class_recall, low.class_recall),
-        accuracy_se=clustered_standard_error(right, counts),
+        accuracy=1 - left * (1 - high.accuracy),
+        class_recall=1 - left * (1 - high.class_recall),
+        accuracy_se=left * clustered_standard_error(correct_per_image(fair, truth), counts),
     )
 
 
