@@ -252,10 +252,12 @@ def test_the_estimate_carries_the_fair_score_by_a_power_law_in_density():
     assert perfect.accuracy == 1.0
 
 
+@pytest.mark.slow
 def test_the_density_exponent_describes_the_dense_masks_of_the_shared_tiles(eilat_dir):
     """DENSITY_EXPONENT is a measurement, so it is checked against one: the default engine's
     pixel error against EilatMixx's dense masks, from 10 and from 25 sampled points per tile,
-    pooled over one tile of each of the 12 photos, falls by about (25 / 10) ** -DENSITY_EXPONENT."""
+    pooled over one tile of each of the 12 photos and two point draws, falls by about
+    (25 / 10) ** -DENSITY_EXPONENT (one draw of 12 tiles alone scatters by about 0.07)."""
     from plas.labels.labelset import read_labelset
     from plas.labels.masks import read_index_mask, sample_points
     from plas.report.benchmark import downscale_pair
@@ -264,22 +266,20 @@ def test_the_density_exponent_describes_the_dense_masks_of_the_shared_tiles(eila
     first_of_photo = {}  # a photo's tiles share the first 10 characters of their name
     for path in sorted((eilat_dir / "images").glob("*.png")):
         first_of_photo.setdefault(path.name[:10], path.name)
-    tiles = list(first_of_photo.values())
     config = PropagationConfig()
     encoder = build_encoder(config.engine)
-    errors = {}
-    for count in (10, 25):
-        total = np.zeros((num_classes, num_classes + 1), np.int64)
-        for seed, name in enumerate(tiles):
-            image, mask = downscale_pair(
-                read_image(eilat_dir / "images" / name),
-                read_index_mask(eilat_dir / "labels" / name),
-                345,
-            )
-            points = sample_points(mask, count, seed=seed)
+    totals = {count: np.zeros((num_classes, num_classes + 1), np.int64) for count in (10, 25)}
+    for k, name in enumerate(first_of_photo.values()):
+        image, mask = downscale_pair(
+            read_image(eilat_dir / "images" / name),
+            read_index_mask(eilat_dir / "labels" / name),
+            345,
+        )
+        for count, draw in ((c, d) for c in totals for d in range(2)):
+            points = sample_points(mask, count, seed=2 * k + draw)
             predicted = propagate(image, points, config, encoder=encoder).mask
-            total += confusion_matrix(predicted, mask, num_classes)
-        errors[count] = 1 - scores(total).pa
+            totals[count] += confusion_matrix(predicted, mask, num_classes)
+    errors = {count: 1 - scores(total).pa for count, total in totals.items()}
     exponent = math.log(errors[10] / errors[25]) / math.log(25 / 10)
     assert abs(exponent - DENSITY_EXPONENT) < 0.15
 
