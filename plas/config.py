@@ -151,10 +151,12 @@ class AutoConfig(Strict):
         "held out in turn, so every point is scored once",
     )
     max_images: int = Field(
-        8,
+        16,
         ge=1,
         description="images (seeded sample of those with two points or more) propagated per "
-        "candidate factor and fold: bounds auto's cost per survey",
+        "candidate factor and fold: bounds auto's cost per survey; 16 rather than 8 narrows "
+        "the estimate's scatter from 4.9 to 3.4 points at 10 points per image "
+        "(bench/auto_estimate.py), at twice the cost",
     )
     classifier_images: int = Field(
         64,

@@ -12,17 +12,19 @@ default): the lead is paired (both settings on the same points) and its error co
 not points, as independent. At 10-25 points per image a few dozen held-out points cannot tell
 settings a few points apart, and choosing the best score alone picked noise (below).
 
-Cost: ``max_images`` x (``folds`` x len(conflict_factors) + 2) propagations per survey (80 at
+Cost: ``max_images`` x (``folds`` x len(conflict_factors) + 2) propagations per survey (160 at
 the defaults) plus one feature pass per image and the ``survey`` candidate's classifiers (one
 per fold and half).
 
 Measured (``bench/stage_one_cv.py --auto --points 10 --draws 3 --max-side 345``, EilatMixx, each
-of 3 photo folds a survey of about 16 tiles, one CPU thread on a shared 2-core machine): 209 s
-per survey at 10 points per image (the earlier quarter held out once: 72 s). Auto scored 32.6 +-
-1.2 mIoU, as ``similarity`` (32.6 +- 1.4; the earlier auto, best score on a quarter held out
-once, 28.2 +- 1.8);
-it switched in 2 of 9 surveys, both times to ``survey``. How close the estimate comes is in
-:mod:`plas.engine.auto.estimate` (``bench/auto_estimate.py``).
+of 3 photo folds a survey of about 16 tiles, ``max_images`` 8, one CPU thread on a shared 2-core
+machine): 209 s per survey at 10 points per image (the earlier quarter held out once: 72 s).
+Auto scored 32.6 +- 1.2 mIoU, as ``similarity`` (32.6 +- 1.4; the earlier auto, best score on a
+quarter held out once, 28.2 +- 1.8); it switched in 2 of 9 surveys, both times to ``survey``.
+Choosing on 16 tiles instead of 8 moved the chosen setting's mIoU on the dense masks by -0.1 +-
+0.2 at 10 points per image and +0.2 +- 1.1 at 25 (paired, 9 fold-surveys each, from
+``bench/auto_estimate.py``'s cache). How close the estimate comes is in
+:mod:`plas.engine.auto.estimate`.
 """
 
 from __future__ import annotations
