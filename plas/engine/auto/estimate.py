@@ -32,7 +32,7 @@ brackets, ``b`` fitted on the other two folds' dense masks (photo-level CV):
     survey's own slope, 16       +2.5 +- 4.5 (4.2)       +0.9 +- 4.6 (3.9)
     power law, b, 16             +2.0 +- 3.3 (2.7)       -0.1 +- 2.6 (2.2)
 
-Per survey the estimate cannot be closer than its standard error (4-7 points on 80-160 held-out
+Per survey the estimate cannot be closer than its standard error (3.7-6.6 points on 80-160 held-out
 points); more sampled images narrow it (``AutoConfig.max_images``).
 """
 
@@ -52,7 +52,10 @@ against the dense masks, at 10 and 25 points per image, log(error_10 / error_25)
 mean over 3 photo folds x 3 point draws of EilatMixx at 345 px (0.29 +- 0.06; 0.25-0.33 by fold;
 ``bench/auto_estimate.py`` prints it). Measured between 10 and 25 points per image and used for
 any density: the step it gives is short (given / full is 3/4 at 4 folds), so an exponent off by
-0.1 moves the estimate by about 1 point at 60 % accuracy."""
+0.1 moves the estimate by about 1 point at 60 % accuracy. On the Moorea export (about 100 points
+per image, 16 sampled images, 2 random halvings, ``bench/stage_one_cv.py --moorea --auto``) it put
+the estimate +0.3 and -1.9 points from the held-out accuracy (the survey's own slope: -1.4 and
+-2.4; its own exponents 0.09 and 0.22)."""
 
 
 @dataclass(frozen=True)
