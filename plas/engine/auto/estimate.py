@@ -55,7 +55,9 @@ any density: the step it gives is short (given / full is 3/4 at 4 folds), so an 
 0.1 moves the estimate by about 1 point at 60 % accuracy. On the Moorea export (about 100 points
 per image, 16 sampled images, 2 random halvings, ``bench/stage_one_cv.py --moorea --auto``) it put
 the estimate +0.3 and -1.9 points from the held-out accuracy (the survey's own slope: -1.4 and
--2.4; its own exponents 0.09 and 0.22)."""
+-2.4; its own exponents 0.09 and 0.22). On EilatMixx (one draw, all 47 tiles, the default
+setting) the exponent rises with density, 0.27 / 0.37 / 0.39 from 10 to 25, 25 to 50 and 50 to
+100 points, so at 100 points per image the step comes out about 0.5 points short."""
 
 
 @dataclass(frozen=True)
