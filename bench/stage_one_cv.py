@@ -55,7 +55,7 @@ from plas.baselines.multilevel import (
 )
 from plas.baselines.registry import MethodRegistry
 from plas.cache_keys import stable_hash
-from plas.config import PropagationConfig
+from plas.config import AutoConfig, PropagationConfig
 from plas.engine.auto import choose_settings, sample_order
 from plas.engine.density import conflict_scale
 from plas.engine.ensemble import vote
@@ -794,7 +794,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "same draws; with --moorea: nearest, plas-ensemble and plas auto",
     )  # fmt: skip
     parser.add_argument(
-        "--auto-images", type=int, default=8, help="auto: AutoConfig.max_images per fold-survey"
+        "--auto-images",
+        type=int,
+        default=AutoConfig().max_images,
+        help="auto: AutoConfig.max_images per fold-survey (default: the library's)",
     )
     parser.add_argument(
         "--dense-encoders",
