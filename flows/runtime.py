@@ -137,9 +137,9 @@ FLOW_PROCESS_SETTINGS = {"distributed.admin.low-level-log-length": 0}
 
 
 # Dask's housekeeping on a local cluster, slowed from its defaults: the scheduler and the nannies
-# share the machine with the workers, and at the defaults (a 20 ms event-loop tick per server, a system
-# monitor with disk counters every 500 ms, a memory check every 100 ms) an idle two-worker cluster
-# took 8 % of a core, from the cores the workers compute on; 1.3 % with these settings.
+# share the machine with the workers, and at the defaults (a 20 ms event-loop tick per server, a
+# system monitor with disk counters every 500 ms, a memory check every 100 ms) an idle two-worker
+# cluster took 8 % of a core, from the cores the workers compute on; 1.3 % with these settings.
 LOCAL_CLUSTER_SETTINGS = {
     "distributed.admin.tick.interval": "500ms",
     "distributed.admin.system-monitor.interval": "5s",
