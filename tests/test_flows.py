@@ -362,7 +362,16 @@ def test_a_local_cluster_stops_with_the_process_that_started_it():
     finally:
         starter.kill()
         starter.wait()
-    _, alive = psutil.wait_procs(processes, timeout=60)
+
+    def running(process: psutil.Process) -> bool:  # an exited orphan may wait as a zombie
+        try:
+            return process.status() != psutil.STATUS_ZOMBIE
+        except psutil.NoSuchProcess:
+            return False
+
+    deadline = time.monotonic() + 60
+    while (alive := [p for p in processes if running(p)]) and time.monotonic() < deadline:
+        time.sleep(0.2)
     assert not alive, f"still running after the flow process died: {alive}"
 
 
