@@ -1,17 +1,20 @@
 """A local Dask cluster (its scheduler and nannies) in a process of its own.
 
-``python -m plas_flows.cluster_process N_WORKERS THREADS_PER_WORKER`` starts the cluster with
-the project's settings, prints the scheduler's address on one line, and serves until its
-standard input closes: the flow process closes it to stop the cluster, and it closes by itself
-when the flow process dies, so no cluster outlives the run that started it.
+``python -m plas_flows.cluster_process N_WORKERS THREADS_PER_WORKER ADDRESS_FILE`` starts the
+cluster with the project's settings, writes the scheduler's address to ``ADDRESS_FILE`` (whole,
+by a rename), and serves until its standard input closes: the flow process closes it to stop
+the cluster, and it closes by itself when the flow process dies, so no cluster outlives the run
+that started it. Standard output and error stay the flow's, for the workers' messages.
 """
 
 from __future__ import annotations
 
+import os
 import sys
+from pathlib import Path
 
 
-def serve(n_workers: int, threads_per_worker: int) -> None:
+def serve(n_workers: int, threads_per_worker: int, address_file: Path) -> None:
     import dask
     from distributed import LocalCluster
 
@@ -34,9 +37,11 @@ def serve(n_workers: int, threads_per_worker: int) -> None:
         dashboard_address=None,
         env={"OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads},
     ) as cluster:
-        print(cluster.scheduler_address, flush=True)
+        partial = address_file.with_name(address_file.name + ".partial")
+        partial.write_text(cluster.scheduler_address)
+        os.replace(partial, address_file)
         sys.stdin.read()  # until the flow process closes it, or dies
 
 
 if __name__ == "__main__":
-    serve(int(sys.argv[1]), int(sys.argv[2]))
+    serve(int(sys.argv[1]), int(sys.argv[2]), Path(sys.argv[3]))

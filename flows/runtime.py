@@ -18,6 +18,8 @@ import logging
 import os
 import subprocess
 import sys
+import tempfile
+import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -168,16 +170,22 @@ class LocalClusterProcess:
     this process dies."""
 
     def __init__(self, n_workers: int, threads_per_worker: int = 1) -> None:
-        self._process = subprocess.Popen(
-            [sys.executable, "-m", "plas_flows.cluster_process", str(n_workers),
-             str(threads_per_worker)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-        )  # fmt: skip
-        assert self._process.stdout is not None
-        self.scheduler_address = self._process.stdout.readline().strip()
-        if not self.scheduler_address:
-            code = self._process.wait()
-            raise RuntimeError(f"the local Dask cluster did not start (exit code {code})")
+        with tempfile.TemporaryDirectory(prefix="plas-cluster-") as folder:
+            address_file = Path(folder) / "scheduler-address"
+            self._process = subprocess.Popen(
+                [sys.executable, "-m", "plas_flows.cluster_process", str(n_workers),
+                 str(threads_per_worker), str(address_file)],
+                stdin=subprocess.PIPE,
+            )  # fmt: skip
+            deadline = time.monotonic() + CLUSTER_START_SECONDS
+            while not address_file.exists():
+                if self._process.poll() is not None or time.monotonic() > deadline:
+                    self.close()
+                    raise RuntimeError(
+                        f"the local Dask cluster did not start (exit code {self._process.poll()})"
+                    )
+                time.sleep(0.05)
+            self.scheduler_address = address_file.read_text().strip()
 
     def close(self) -> None:
         """Stop the cluster: its process ends when its standard input closes."""
@@ -197,6 +205,7 @@ class LocalClusterProcess:
         self.close()
 
 
+CLUSTER_START_SECONDS = 300
 CLUSTER_STOP_SECONDS = 60
 
 
