@@ -34,6 +34,7 @@ if "ARROW_DEFAULT_MEMORY_POOL" not in os.environ:
 # thread freed there; the flow process runs many threads (Prefect's task runs, Dask's client),
 # so its peak memory grew with the survey: a 1,000-image survey after an 8-image one added
 # 35, 35, 36 MB by default and 30, 29, 28 MB with two arenas (a fast engine, 2 workers). Capped
-# where this package is first imported; MALLOC_ARENA_MAX, read by glibc at start, wins if set.
+# where this package is first imported (Dask workers import it too, so their threads share two
+# arenas as well); MALLOC_ARENA_MAX, read by glibc at start, wins if set.
 if "MALLOC_ARENA_MAX" not in os.environ and platform.libc_ver()[0] == "glibc":
     ctypes.CDLL(None).mallopt(M_ARENA_MAX, FLOW_MALLOC_ARENAS)
