@@ -258,15 +258,13 @@ def run_on_cluster(function: Callable[..., T], calls: Sequence[tuple[Any, ...]])
     client = active_client()
     if client is None:
         return [function(*args) for args in calls]
-    return client.gather([client.submit(function, *args, pure=False) for args in calls])
+    return _gather_dealt(client, function, calls)
 
 
 def run_from_task(function: Callable[..., T], calls: Sequence[tuple[Any, ...]]) -> list[T]:
     """:func:`run_on_cluster` for a function that itself runs on a worker (handed to plas as
     its ``map_calls``): it leaves the worker's task slot while it waits, so that slot works on
-    the calls too; outside a worker, one after another. The calls are dealt out over the task
-    slots in turn, so a call per slot puts every slot to work: left to the scheduler, a worker
-    that finishes its first call quickly may take them all."""
+    the calls too; outside a worker, one after another."""
     from distributed import get_worker, worker_client
 
     try:
@@ -274,18 +272,24 @@ def run_from_task(function: Callable[..., T], calls: Sequence[tuple[Any, ...]]) 
     except ValueError:  # not inside a Dask task
         return [function(*args) for args in calls]
     with worker_client() as client:
-        slots = task_slots(client)
-        futures = [
-            client.submit(
-                function,
-                *args,
-                pure=False,
-                workers=[slots[index % len(slots)]],
-                allow_other_workers=True,
-            )
-            for index, args in enumerate(calls)
-        ]
-        return client.gather(futures)
+        return _gather_dealt(client, function, calls)
+
+
+def _gather_dealt(
+    client: Client, function: Callable[..., T], calls: Sequence[tuple[Any, ...]]
+) -> list[T]:
+    """The results of ``calls`` submitted to ``client``. Several calls are dealt out over the
+    task slots in turn, so a call per slot puts every slot to work: left to the scheduler, a
+    worker that finishes its first call quickly may take them all. A slot that is lost does
+    not hold its call back (``allow_other_workers``)."""
+    slots = task_slots(client) if len(calls) > 1 else []
+    futures = []
+    for index, args in enumerate(calls):
+        where = (
+            {"workers": [slots[index % len(slots)]], "allow_other_workers": True} if slots else {}
+        )
+        futures.append(client.submit(function, *args, pure=False, **where))
+    return client.gather(futures)
 
 
 def result_storage_location(storage_root: str) -> str:
