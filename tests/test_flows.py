@@ -100,8 +100,9 @@ def test_second_run_is_all_cache_hits_and_growth_recomputes_only_new(
 def test_the_flow_process_keeps_no_part_of_a_finished_propagation(
     tmp_path, suim_dir, prefect_api, scheduler
 ):
-    """Dask's message logs kept every part sent (its Shard with the jobs and their points) in
-    this process until 1,000 batches had passed, so its memory grew with the survey."""
+    """Nothing of a finished propagation stays in the flow process: Dask's message logs once
+    kept every part sent (its Shard with the jobs and their points) until 1,000 batches had
+    passed, while the scheduler ran here, so its memory grew with the survey."""
     catalog = write_catalog(tmp_path, suim_dir, n_images=4)
     ingest(catalog)
     assert propagate_survey(PropagateParams(catalog=str(catalog), survey=SURVEY)).computed == 4
@@ -120,7 +121,7 @@ def test_the_flow_process_keeps_no_part_of_a_finished_propagation(
 
 
 ARENA_COUNT = """
-import ctypes, threading
+import ctypes, sys, threading
 import plas_flows
 libc = ctypes.CDLL(None)
 libc.malloc.restype = libc.fopen.restype = ctypes.c_void_p
@@ -151,8 +152,9 @@ def test_the_flow_process_caps_malloc_arenas_unless_the_user_set_them(tmp_path, 
     if user_setting:
         env["MALLOC_ARENA_MAX"] = user_setting
     report = tmp_path / "malloc_info.xml"
-    script = "import sys\n" + ARENA_COUNT
-    subprocess.run([sys.executable, "-c", script, str(report)], env=env, check=True, timeout=120)
+    subprocess.run(
+        [sys.executable, "-c", ARENA_COUNT, str(report)], env=env, check=True, timeout=120
+    )
     arenas = report.read_text().count("<heap nr=")
     assert arenas <= most
     if user_setting:
