@@ -51,9 +51,10 @@ def test_write_read_layout_and_attributes(tmp_path):
     assert node.attrs["labelset"]["codes"] == ["Sand", "Porit", "CCA"]
     assert node.attrs["parameters"]["engine"]["num_superpixels"] == 100
     assert node.attrs["method"] == "plas-ensemble" and "written_at" in node.attrs
-    array = node["mask"]
-    assert array.metadata.dimension_names == ("y", "x")
-    assert array.chunks == (30, 50)  # one image = one chunk
+    assert isinstance(node, zarr.Array) and node.attrs["bands"] == ["mask", "agreement"]
+    assert node.metadata.dimension_names == ("band", "y", "x")
+    assert node.chunks == (2, 30, 50)  # one image = one chunk
+    assert group.attrs["plas_layout"] == "2"
     assert group["propagated/reef"].attrs["labelset"]["names"] == list(LABELS.names)
 
     index = store.index()
@@ -90,10 +91,8 @@ def test_rewrites_replace_or_drop_the_agreement_and_pairs_skip_incomplete_masks(
     assert store.read("reef", image_id(2), agreement=False)[1] is None
     store.write("reef", image_id(2), mask, None, {})  # a rewrite without agreement drops it
     assert store.read("reef", image_id(2))[1] is None
-    assert (
-        "agreement"
-        not in zarr.open_group(str(tmp_path / "masks.zarr"))[f"propagated/reef/{image_id(2)}"]
-    )
+    stored = zarr.open_group(str(tmp_path / "masks.zarr"))[f"propagated/reef/{image_id(2)}"]
+    assert stored.shape == (1, 12, 16) and stored.attrs["bands"] == ["mask"]
     other, _ = random_mask(3, (12, 16))
     store.write("reef", image_id(2), other, agreement, {})
     got, got_agreement = store.read("reef", image_id(2))
@@ -106,6 +105,30 @@ def test_rewrites_replace_or_drop_the_agreement_and_pairs_skip_incomplete_masks(
     pairs = list(store.scored_pairs("reef", [image_id(s) for s in (2, 3, 5)]))
     assert len(pairs) == 1
     assert np.array_equal(pairs[0][0], other) and np.array_equal(pairs[0][1], truth)
+
+
+def test_layout_1_masks_are_read_and_a_rewrite_replaces_them(tmp_path):
+    """Stores written before layout 2 held a group per image with ``mask`` and ``agreement``
+    arrays: they stay readable, and rewriting such an image leaves a layout 2 array."""
+    mask, agreement = random_mask(5, (10, 14))
+    root = zarr.open_group(str(tmp_path / "masks.zarr"), mode="a", use_consolidated=False)
+    root.update_attributes({"plas_layout": "1"})
+    for seed, arrays in ((5, {"mask": mask, "agreement": agreement}), (6, {"mask": mask})):
+        legacy = root.create_group(f"propagated/reef/{image_id(seed)}")
+        for name, data in arrays.items():
+            legacy.create_array(name, data=data, chunks=data.shape, dimension_names=("y", "x"))
+        legacy.update_attributes({"complete": True, "has_agreement": len(arrays) == 2})
+    store = MaskStore(tmp_path)
+    got_mask, got_agreement = store.read("reef", image_id(5))
+    assert np.array_equal(got_mask, mask) and np.array_equal(got_agreement, agreement)
+    assert store.read("reef", image_id(6))[1] is None
+    assert store.has("reef", image_id(5)) and store.attrs("reef", image_id(5))["complete"]
+
+    other, _ = random_mask(6, (10, 14))
+    store.write("reef", image_id(5), other, agreement, {})
+    assert isinstance(store.group[f"propagated/reef/{image_id(5)}"], zarr.Array)
+    got_mask, got_agreement = store.read("reef", image_id(5))
+    assert np.array_equal(got_mask, other) and np.array_equal(got_agreement, agreement)
 
 
 def _write_one(root: str, seed: int) -> str:
@@ -144,7 +167,7 @@ def test_many_worker_processes_write_at_once(tmp_path):
     root_metadata = json.loads((tmp_path / "masks.zarr" / "zarr.json").read_text())
     assert "consolidated_metadata" not in root_metadata  # every writer would parse it
     reopened = zarr.open_group(str(tmp_path / "masks.zarr"), mode="r", use_consolidated=False)
-    assert reopened[f"propagated/reef/{image_id(3)}/mask"].shape == (61, 60)
+    assert reopened[f"propagated/reef/{image_id(3)}"].shape == (2, 61, 60)
 
 
 def test_prepare_drops_consolidated_metadata_an_older_version_left(tmp_path):
@@ -299,15 +322,20 @@ def test_the_index_names_the_key_of_complete_masks_only(tmp_path, monkeypatch):
     store.write("reef", image_id(1), mask, agreement, {"cache_key": "key-1"})
     assert store.index(survey="reef")["cache_key"].tolist() == ["key-1"]
 
-    def dies(*args, **kwargs):
-        raise OSError("disk gone")
+    create_array = zarr.Group.create_array
 
-    monkeypatch.setattr(zarr.Group, "create_array", dies)
+    def dies_replacing(self, *args, overwrite=False, **kwargs):
+        if overwrite:
+            raise OSError("disk gone")
+        return create_array(self, *args, overwrite=overwrite, **kwargs)
+
+    monkeypatch.setattr(zarr.Group, "create_array", dies_replacing)
     with pytest.raises(OSError, match="disk gone"):
         MaskStore(tmp_path).write("reef", image_id(1), mask, agreement, {"cache_key": "key-1"})
     monkeypatch.undo()
     assert MaskStore(tmp_path).index(survey="reef")["cache_key"].isna().all()
-    assert not MaskStore(tmp_path).has("reef", image_id(1))
+    MaskStore(tmp_path).write("reef", image_id(1), mask, agreement, {"cache_key": "key-1"})
+    assert MaskStore(tmp_path).index(survey="reef")["cache_key"].tolist() == ["key-1"]
 
 
 def index_files(root: Path, kind: str = "propagated") -> list[Path]:

@@ -1,23 +1,31 @@
 """The Zarr (v3) mask store: every dense mask and its ensemble agreement map, many writers at once.
 
-Layout (under ``<storage root>/masks.zarr``; a root that itself ends in ``.zarr`` is used as is)::
+Layout 2 (under ``<storage root>/masks.zarr``; a root that itself ends in ``.zarr`` is used
+as is)::
 
-    masks.zarr/                         root group, attrs: layout version
+    masks.zarr/                         root group, attrs: plas_layout (the layout written)
       <kind>/                           "propagated" (Stage One), "predicted" (Stage Two),
                                         "ground_truth" (imported dense masks)
         <survey>/                       group, attrs: labelset {codes, names, colours}
-          <image_id>/                   group per image (SHA-256 of the image bytes), attrs:
-                                        complete, method, parameters, labelset, code_version,
-                                        written_at, height, width, plus the caller's own
-            mask        uint8 [y, x]    class index, 255 = unlabelled; one chunk = the whole image
-            agreement   uint8 [y, x]    members voting for the winning class (absent for masks
+          <image_id>                    uint8 [band, y, x], one array per image (SHA-256 of the
+                                        image bytes), one chunk = the whole image; attrs:
+                                        complete, bands, method, parameters, labelset,
+                                        code_version, written_at, height, width, plus the
+                                        caller's own
+            band 0 "mask"               class index, 255 = unlabelled
+            band 1 "agreement"          members voting for the winning class (absent for masks
                                         without an ensemble, e.g. imported ground truth)
 
-Why one group per image: surveys mix image sizes, and one image = one array = one chunk means
+Why one array per image: surveys mix image sizes, and one image = one array = one chunk means
 one writer per chunk, the only pattern Zarr v3 makes safe for concurrent processes, with no
-shared array metadata to update. A crashed write is never read as whole: a write first marks the
-image group ``complete: false``, writes both arrays, and only then sets ``complete: true`` (the
-attribute file is replaced atomically); readers refuse groups that are not complete.
+shared array metadata to update. The mask and its agreement share the chunk because every zarr
+node costs a write of its own (one array and an attribute update take about 7 ms of CPU, where
+layout 1's group with two arrays took about 18). A crashed write is never read as whole: the
+array is created marked ``complete: false`` with its data, and only then set ``complete: true``
+(the attribute file is replaced whole); readers refuse arrays that are not complete.
+
+Layout 1 stores (a group per image holding ``mask`` and ``agreement`` arrays) are still read,
+and a rewrite of such an image replaces its group with an array.
 
 Beside the Zarr store, a Parquet index (``<root>/catalog/mask_index/kind=<kind>/survey=<id>/``,
 one small file per write or per block of writes in :meth:`MaskStore.deferred_index`, compacted
@@ -56,7 +64,8 @@ from plas.labels.labelset import LabelSet
 from plas.store.parquet import CATALOG_DIR, SCHEMA_VERSION, filesystem, read_partitioned
 from plas.version import code_version
 
-LAYOUT_VERSION = "1"
+LAYOUT_VERSION = "2"
+BANDS = ("mask", "agreement")
 KINDS = ("propagated", "predicted", "ground_truth")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
@@ -188,34 +197,20 @@ class MaskStore:
             "has_agreement": agreement is not None,
         }
         self._ensure_survey_group(kind, survey, user.get("labelset"))
-        # Each zarr call here waits on zarr's I/O loop (about 5 ms), so a new image's group is
-        # created already marked incomplete and its arrays are created with their data.
-        image_group, created = self._open_or_create_incomplete(location)
-        if not created:
-            if image_group.attrs.get("complete") is True:
+        bands = mask[None] if agreement is None else np.stack([mask, agreement])
+        meta["bands"] = list(BANDS[: len(bands)])
+        try:  # a new image (the common case) costs no lookup first
+            array = self._create_incomplete(location, bands, meta, overwrite=False)
+        except (ContainsArrayError, ContainsGroupError):  # written before, or a moment ago
+            if self.group[location].attrs.get("complete") is True:
                 # A rewrite: until it completes, the index must not name the old mask's key,
                 # or a run after a crash here would skip an incomplete image.
                 invalid = self._index_row(
                     image_id, location, {**meta, "cache_key": None}, written_at
                 )
                 self._write_index_rows(kind, survey, invalid)
-            if image_group.attrs.get("complete") is not False:
-                image_group.update_attributes({"complete": False})
-            if agreement is None and "agreement" in image_group:
-                del image_group["agreement"]
-        arrays = {"mask": (mask, IGNORE)}
-        if agreement is not None:
-            arrays["agreement"] = (agreement, 0)
-        for name, (data, fill) in arrays.items():
-            image_group.create_array(
-                name,
-                data=data,
-                chunks=data.shape,
-                fill_value=fill,
-                dimension_names=("y", "x"),
-                overwrite=True,
-            )
-        image_group.attrs.put({**meta, "complete": True})
+            array = self._create_incomplete(location, bands, meta, overwrite=True)
+        array.update_attributes({"complete": True})
         row = self._index_row(image_id, location, meta, dt.datetime.now(dt.UTC))
         if self._deferred_rows is None:
             self._write_index_rows(kind, survey, row)
@@ -240,17 +235,20 @@ class MaskStore:
             for (kind, survey), rows in deferred.items():
                 self._write_index_rows(kind, survey, pa.concat_tables(rows))
 
-    def _open_or_create_incomplete(self, path: str) -> tuple[zarr.Group, bool]:
-        """The image group at ``path`` and whether this call created it (marked incomplete).
-        Creating comes first: it checks for an existing node itself, so a new image (the
-        common case) costs one check, not a failed lookup and then that check."""
-        try:
-            return self.group.create_group(path, attributes={"complete": False}), True
-        except (ContainsGroupError, ContainsArrayError):  # written before, or a moment ago
-            node = self.group[path]
-        if not isinstance(node, zarr.Group):
-            raise ValueError(f"{self.zarr_uri}/{path} is an array, not an image group")
-        return node, False
+    def _create_incomplete(
+        self, path: str, bands: np.ndarray, meta: dict, *, overwrite: bool
+    ) -> zarr.Array:
+        """The image's array with its data, marked incomplete; ``overwrite`` replaces whatever
+        is at ``path`` (an earlier array, or a layout 1 group)."""
+        return self.group.create_array(
+            path,
+            data=bands,
+            chunks=bands.shape,
+            fill_value=IGNORE,
+            dimension_names=("band", "y", "x"),
+            attributes={**meta, "complete": False},
+            overwrite=overwrite,
+        )
 
     def _require_group(self, path: str) -> zarr.Group:
         """Open or create a group; another process creating it at the same moment is fine."""
@@ -308,36 +306,38 @@ class MaskStore:
         pq.write_table(rows, temporary, filesystem=fs)
         fs.move(temporary, f"{folder}/{rows['image_id'][0].as_py()}-{token}.parquet")
 
-    def _image_group(self, survey: str, image_id: str, kind: str) -> zarr.Group | None:
+    def _image_node(self, survey: str, image_id: str, kind: str) -> zarr.Array | zarr.Group | None:
+        """The image's complete array (or layout 1 group), else None."""
         location = self.location(survey, image_id, kind)
         try:
             node = self.group[location]
         except KeyError:
             return None
-        if not isinstance(node, zarr.Group) or node.attrs.get("complete") is not True:
-            return None
-        return node
+        return node if node.attrs.get("complete") is True else None
 
     def has(self, survey: str, image_id: str, *, kind: str = "propagated") -> bool:
         """True only for a completely written mask."""
-        return self._image_group(survey, image_id, kind) is not None
+        return self._image_node(survey, image_id, kind) is not None
 
     def read(
         self, survey: str, image_id: str, *, kind: str = "propagated", agreement: bool = True
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """(mask uint8 [H, W], agreement uint8 [H, W] or None: also None when not asked for);
         KeyError when not complete."""
-        group = self._image_group(survey, image_id, kind)
-        if group is None:
+        node = self._image_node(survey, image_id, kind)
+        if node is None:
             raise KeyError(
                 f"no complete {kind} mask for image {image_id} of survey {survey} "
                 f"in {self.zarr_uri}"
             )
-        mask = np.asarray(group["mask"][...])
-        stored = group.attrs.get("has_agreement")
-        if agreement and (stored is True or (stored is None and "agreement" in group)):
-            return mask, np.asarray(group["agreement"][...])
-        return mask, None
+        if isinstance(node, zarr.Group):  # layout 1
+            mask = np.asarray(node["mask"][...])
+            stored = agreement and node.attrs.get("has_agreement") is not False
+            if stored and "agreement" in node:
+                return mask, np.asarray(node["agreement"][...])
+            return mask, None
+        bands = np.asarray(node[...])
+        return bands[0], (bands[1] if agreement and len(bands) > 1 else None)
 
     def scored_pairs(
         self, survey: str, image_ids: Iterable[str]
@@ -353,10 +353,10 @@ class MaskStore:
             yield propagated, truth
 
     def attrs(self, survey: str, image_id: str, *, kind: str = "propagated") -> dict[str, Any]:
-        group = self._image_group(survey, image_id, kind)
-        if group is None:
+        node = self._image_node(survey, image_id, kind)
+        if node is None:
             raise KeyError(f"no complete {kind} mask for image {image_id} of survey {survey}")
-        return dict(group.attrs)
+        return dict(node.attrs)
 
     def index(self, *, kind: str | None = None, survey: str | None = None) -> pd.DataFrame:
         """``image_id, location, height, width, has_agreement, method, code_version,
