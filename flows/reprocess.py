@@ -13,12 +13,13 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from pydantic import BaseModel, Field
 
 from plas.catalog import load_catalog
+from plas.report.run_overlays import SurveyOverlay
 from plas_flows import runtime
 from plas_flows.evaluate import ScoreSummary, score_propagation_task
 from plas_flows.ingest import IngestSummary, ingest_task
 from plas_flows.params import PropagateParams, ReprocessParams, TrainParams
 from plas_flows.propagate import SHARDS_IN_FLIGHT, PropagationSummary, propagate
-from plas_flows.report import publish_run_report
+from plas_flows.report import publish_run_report, survey_overlays
 from plas_flows.train import TrainEvaluation, train_then_evaluate
 
 
@@ -48,6 +49,7 @@ def reprocess_archive(params: ReprocessParams) -> ReprocessSummary:
     ingested: dict[str, IngestSummary] = {}
     propagated: dict[str, PropagationSummary] = {}
     stage_one: dict[str, ScoreSummary | None] = {}
+    overlays: dict[str, list[SurveyOverlay]] = {}
     score = score_propagation_task.with_options(
         result_storage=runtime.result_storage(catalog.storage.root)
     )
@@ -61,10 +63,11 @@ def reprocess_archive(params: ReprocessParams) -> ReprocessSummary:
                 ),
             )
             stage_one[survey_id] = score(catalog, survey_id)
+            overlays[survey_id] = survey_overlays(catalog, survey_id)
     evaluation: TrainEvaluation | None = None
     if params.train:
         evaluation = train_then_evaluate(catalog, TrainParams(catalog=params.catalog))
-    publish_run_report(catalog, propagated, stage_one, evaluation)
+    publish_run_report(propagated, stage_one, evaluation, overlays)
     return ReprocessSummary(
         storage_root=catalog.storage.root,
         ingest=ingested,
