@@ -3,9 +3,10 @@ measure on the dense masks, for estimators that differ only in how they read the
 
 Each photo fold of ``bench/stage_one_cv.py`` (EilatMixx, photo-level folds) is a survey. Once per
 (count, draw, fold) this bench propagates every tile of the fold with each candidate of
-``AutoConfig`` held out both ways auto holds points out (``folds`` groups, and halves), and at
-full density, and caches each candidate's held-out predictions and its confusion matrix per
-tile against the dense mask (``--cache``). The estimators are then replayed from the cache, so
+``AutoConfig`` held out as auto holds points out (``folds`` groups), held out by halves (for the
+survey's own slope, which auto no longer measures), and at full density, and caches each
+candidate's held-out predictions and its confusion matrix per tile against the dense mask
+(``--cache``). The estimators are then replayed from the cache, so
 changing one costs no propagation, each at ``max_images`` 8 and 16 (every tile of a fold):
 
 - ``power law, b 0.29 (shipped)``: :func:`plas.engine.auto.estimate_accuracy` on the cached
@@ -60,12 +61,14 @@ from plas.engine.auto import (
     nested_choices,
     out_of_fold,
     pick,
+    point_ranks,
     sample_order,
     split_classifiers,
 )
 from plas.engine.features import build_encoder
 from plas.engine.survey import fit_survey_classifier, point_features
 from plas.labels.labelset import read_labelset
+from plas.labels.points import Points
 from plas.metrics import confusion_matrix, scores
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -78,7 +81,8 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 class SurveyRecord:
     """What one fold-survey's propagations give, in ``sample_order`` (the first ``max_images``
     are what auto samples): per tile its points' classes, held-out predictions per candidate
-    (``folds`` split and halves split), and the dense confusion matrix per candidate."""
+    (``folds`` split as auto's, and halves split: :func:`halves_of`), and the dense confusion
+    matrix per candidate."""
 
     names: list[str]
     truth: list[np.ndarray]
@@ -97,6 +101,12 @@ def auto_config(base: PropagationConfig) -> PropagationConfig:
     )
 
 
+def halves_of(points: list[Points], image_ids: list[str], seed: int) -> list[np.ndarray]:
+    """Each tile's half of every point [P_i], from the ranks auto's folds are dealt by, so a half
+    is as even as a fold; what auto held out for its thinned score before it dropped it."""
+    return [point_ranks(p, i, seed) % 2 for p, i in zip(points, image_ids, strict=True)]
+
+
 def record_survey(
     survey: list[Tile], count: int, draw: int, num_classes: int, encoder: torch.nn.Module
 ) -> SurveyRecord:
@@ -110,18 +120,25 @@ def record_survey(
     tiles = [survey[i] for i in order]
     points = [points[i] for i in order]
     images = [t.image for t in tiles]
-    folds, halves = hold_out_groups(points, [t.name for t in tiles], config.auto)
+    names = [t.name for t in tiles]
+    folds = hold_out_groups(points, names, config.auto)
+    halves = halves_of(points, names, config.auto.seed)
     sources = [full_resolution_features(image, config, encoder, "cpu") for image in images]
-    classifiers = split_classifiers(sources, points, (folds, halves), config, num_classes, None)
-    candidates = candidates_of(config.auto, survey=classifiers is not None)
+    classifiers = [
+        split_classifiers(sources, points, groups, config, num_classes, None)
+        for groups in (folds, halves)
+    ]
+    survey_rule = all(c is not None for c in classifiers)  # on both splits, or on neither
+    candidates = candidates_of(config.auto, survey=survey_rule)
 
-    def held_out(groups, index):
+    def held_out(groups, split):
         return out_of_fold(
             images, points, groups, candidates, config, encoder, "cpu", sources,
-            classifiers and classifiers[index],
+            split if survey_rule else None,
         )  # fmt: skip
 
-    predicted_folds, predicted_halves = held_out(folds, 0), held_out(halves, 1)
+    predicted_folds = held_out(folds, classifiers[0])
+    predicted_halves = held_out(halves, classifiers[1])
     rows, labels = point_features(images, points, base.engine, encoder)
     classifier = fit_survey_classifier(rows, labels, num_classes)
     confusion: dict[Candidate, list[np.ndarray]] = {c: [] for c in candidates}
@@ -134,7 +151,7 @@ def record_survey(
             for candidate, mask in masks.items():
                 confusion[candidate].append(tile.confusion(mask, num_classes))
     return SurveyRecord(
-        names=[t.name for t in tiles],
+        names=names,
         truth=[p.classes.astype(np.int64) for p in points],
         folds=folds,
         halves=halves,
@@ -195,8 +212,7 @@ def replay(record: SurveyRecord, max_images: int, num_classes: int) -> dict[str,
     nested = [on_folds[c][j] for j, c in enumerate(chosen_per_image)]
     nested_thin = [on_halves[c][j] for j, c in enumerate(chosen_per_image)]
     shipped = estimate_accuracy(
-        nested, nested_thin, truth, num_classes, points_per_image=points_per_image,
-        given_per_image=given, thinned_per_image=thinned,
+        nested, truth, num_classes, points_per_image=points_per_image, given_per_image=given,
         chosen=next(s for s in scored if s.candidate == winner),
     )  # fmt: skip
     counts = np.array([t.size for t in truth], float)

@@ -33,7 +33,7 @@ from pydantic import BaseModel
 
 from plas.catalog import Catalog, load_catalog
 from plas.config import PropagationConfig
-from plas.engine.auto import AutoChoice
+from plas.engine.auto import DENSITY_EXPONENT, AutoChoice
 from plas.engine.survey import SurveyClassifier
 from plas.stage_one import (
     AUTO_SETTINGS_KEY,
@@ -353,8 +353,8 @@ def _publish_choice(survey: str, choice: AutoChoice) -> None:
             f"{estimate.points_per_image:.1f} points per image: point accuracy "
             f"{100 * estimate.accuracy:.1f} % (standard error {100 * estimate.accuracy_se:.1f}), "
             f"mean class recall {100 * estimate.class_recall:.1f} % (each image scored with the "
-            f"setting chosen on the others, extrapolated in log density from "
-            f"{estimate.thinned_per_image:.1f} and {estimate.given_per_image:.1f} points)"
+            f"setting chosen on the others, its error carried to the survey's density as "
+            f"points per image to the power -{DENSITY_EXPONENT:g})"
         ),
     )
 

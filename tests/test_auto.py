@@ -50,8 +50,9 @@ def survey(tmp_path, suim_dir):
 def test_auto_reads_only_the_survey_images_and_points_never_a_dense_mask(survey, monkeypatch):
     """Checked, not assumed: every file auto opens is one of the survey's images, no mask
     reader runs (the masks are gone too), every point of a sampled image is held out exactly
-    once and never given in the same propagation, and each 'survey' classifier is fitted
-    without the points it is scored on."""
+    once and never given in the same propagation, the estimate propagates nothing beyond the
+    choice's folds, and each 'survey' classifier is fitted without the points it is scored
+    on."""
     jobs = survey_jobs(load_catalog(survey), SURVEY)
     shutil.rmtree(survey.parent / "masks")  # the dense ground truth: nothing left to read
 
@@ -104,21 +105,23 @@ def test_auto_reads_only_the_survey_images_and_points_never_a_dense_mask(survey,
     own: set = set()
     for image_id, (points, ranks) in ranked.items():
         assert points == points_of[image_id]  # the survey's own points, as stored
-        assert sorted(ranks) == list(range(len(points)))  # folds and halves partition them
+        assert sorted(ranks) == list(range(len(points)))  # the folds partition them
         own |= set(zip(points.rows, points.cols, points.classes))
     held_once = [held for given, held in propagations]
     for given, held in propagations:
         assert held and given and not given & held and given | held <= own
     factors = len(CONFIG.auto.conflict_factors)
-    folds = held_once[: 2 * CONFIG.auto.folds * factors : factors]  # one per image and fold
+    # One propagation per image, fold and conflict factor (16 here, 128 at the defaults' 16
+    # images), and no more: the estimate reads the choice's own held-out predictions.
+    assert len(propagations) == 2 * CONFIG.auto.folds * factors == 16
+    folds = held_once[::factors]  # one per image and fold
     assert sorted(p for held in folds for p in held) == sorted(own)  # every point once
     assert choice.held_out_points == len(own) == 48
     # Each classifier is fitted on every point of the survey but those it is scored on: one per
-    # fold, then one per half.
+    # fold.
     total = sum(len(job.points) for job in jobs)
     ranks = np.concatenate([ranks for _, ranks in ranked.values()])
-    expected = [total - np.sum(ranks % CONFIG.auto.folds == k) for k in range(4)]
-    assert fitted == expected + [total - np.sum(ranks % 2 == h) for h in range(2)]
+    assert fitted == [total - np.sum(ranks % CONFIG.auto.folds == k) for k in range(4)]
 
 
 def test_scores_are_the_engine_own_masks_and_the_choice_is_deterministic(survey):
@@ -229,26 +232,24 @@ def test_the_fair_estimate_scores_each_image_with_what_the_others_chose():
 
 def test_the_estimate_carries_the_fair_score_by_a_power_law_in_density():
     """The fair (nested) score's error rate shrinks by (given / full) ** DENSITY_EXPONENT: the
-    winner's lucky score (0.95 here) and the survey's own thinned score move nothing, the
-    standard error shrinks by the same factor, and the step is smaller for better masks."""
+    winner's lucky score (0.95 here) moves nothing, the standard error shrinks by the same
+    factor, and the step is smaller for better masks."""
     truth = [np.ones(20, np.int64)] * 4
     lucky = Score(Candidate("graph", 1.0), 0.95, 0.95)
-    density = {"points_per_image": 24, "given_per_image": 18, "thinned_per_image": 12}
-    fair, thinned = _predictions([15, 16, 14, 15]), _predictions([13, 15, 14, 14])
-    estimate = estimate_accuracy(fair, thinned, truth, 2, chosen=lucky, **density)
+    density = {"points_per_image": 24, "given_per_image": 18}
+    fair = _predictions([15, 16, 14, 15])
+    estimate = estimate_accuracy(fair, truth, 2, chosen=lucky, **density)
     left = 0.75**DENSITY_EXPONENT
-    assert estimate.accuracy_given == 0.75 and estimate.accuracy_thinned == 0.7
+    assert estimate.accuracy_given == 0.75
     assert estimate.accuracy == pytest.approx(1 - 0.25 * left)
     assert estimate.accuracy_chosen == 0.95  # reported, not used
-    steep = estimate_accuracy(fair, _predictions([5] * 4), truth, 2, chosen=lucky, **density)
-    assert steep.accuracy == estimate.accuracy  # the survey's own slope is not read
-    unscaled = estimate_accuracy(fair, fair, truth, 2, chosen=lucky, **density, exponent=0.0)
+    unscaled = estimate_accuracy(fair, truth, 2, chosen=lucky, **density, exponent=0.0)
     assert unscaled.accuracy == 0.75
     assert unscaled.accuracy_se > 0
     assert estimate.accuracy_se == pytest.approx(left * unscaled.accuracy_se)
-    better = estimate_accuracy(_predictions([18] * 4), thinned, truth, 2, chosen=lucky, **density)
+    better = estimate_accuracy(_predictions([18] * 4), truth, 2, chosen=lucky, **density)
     assert 0 < better.accuracy - 0.9 < estimate.accuracy - 0.75  # less error left to remove
-    perfect = estimate_accuracy(_predictions([20] * 4), thinned, truth, 2, chosen=lucky, **density)
+    perfect = estimate_accuracy(_predictions([20] * 4), truth, 2, chosen=lucky, **density)
     assert perfect.accuracy == 1.0
 
 

@@ -108,13 +108,10 @@ ESTIMATES_SCHEMA = _schema(
         pa.field("held_out_points", pa.int32(), nullable=False),
         pa.field("points_per_image", pa.float64(), nullable=False),  # the density estimated at
         pa.field("given_per_image", pa.float64(), nullable=False),
-        pa.field("thinned_per_image", pa.float64(), nullable=False),
         pa.field("accuracy_given", pa.float64(), nullable=False),  # fair: nested, held-out points
         pa.field("recall_given", pa.float64(), nullable=False),
         pa.field("accuracy_chosen", pa.float64()),  # the winner's own score: optimistic
         pa.field("recall_chosen", pa.float64()),
-        pa.field("accuracy_thinned", pa.float64(), nullable=False),
-        pa.field("recall_thinned", pa.float64(), nullable=False),
         pa.field("estimated_accuracy", pa.float64(), nullable=False),  # at points_per_image
         pa.field("estimated_class_recall", pa.float64(), nullable=False),
         pa.field("accuracy_se", pa.float64(), nullable=False),  # of the estimate, by image

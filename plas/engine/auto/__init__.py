@@ -6,8 +6,8 @@ with. Only the points given to it are read: never a dense mask, never another su
 
 - :mod:`plas.engine.auto.candidates`: the settings a survey may choose, and a setting's score
 - :mod:`plas.engine.auto.held_out`: the held-out propagation the choice and the estimate share
-  (folds and halves of each image's points, one propagation per fold and factor that every
-  rule re-labels, the ``survey`` candidate's classifiers)
+  (folds of each image's points, one propagation per fold and factor that every rule
+  re-labels, the ``survey`` candidate's classifiers)
 - :mod:`plas.engine.auto.choice`: :func:`choose_settings`, the margin rule (:func:`pick`) and
   its leave-one-image-out form (:func:`nested_choices`)
 - :mod:`plas.engine.auto.estimate`: the accuracy the survey's masks can expect

@@ -12,13 +12,15 @@ default): the lead is paired (both settings on the same points) and its error co
 not points, as independent. At 10-25 points per image a few dozen held-out points cannot tell
 settings a few points apart, and choosing the best score alone picked noise (below).
 
-Cost: ``max_images`` x (``folds`` x len(conflict_factors) + 2) propagations per survey (160 at
-the defaults) plus one feature pass per image and the ``survey`` candidate's classifiers (one
-per fold and half).
+Cost: ``max_images`` x ``folds`` x len(conflict_factors) propagations per survey (128 at the
+defaults) plus one feature pass per image and the ``survey`` candidate's classifiers (one per
+fold); the estimate reads the same held-out predictions and propagates nothing more.
 
 Measured (``bench/stage_one_cv.py --auto --points 10 --draws 3 --max-side 345``, EilatMixx, each
 of 3 photo folds a survey of about 16 tiles, ``max_images`` 8, one CPU thread on a shared 2-core
-machine): 209 s per survey at 10 points per image (the earlier quarter held out once: 72 s).
+machine): 209 s per survey at 10 points per image, when auto also propagated half of each
+image's points for a score it no longer keeps (10 propagations per image, now 8; the earlier
+quarter held out once: 72 s).
 Auto scored 32.6 +- 1.2 mIoU, as ``similarity`` (32.6 +- 1.4; the earlier auto, best score on a
 quarter held out once, 28.2 +- 1.8); it switched in 2 of 9 surveys, both times to ``survey``.
 Choosing on 16 tiles instead of 8 moved the chosen setting's mIoU on the dense masks by -0.1 +-
@@ -53,7 +55,7 @@ from plas.engine.auto.held_out import (
     out_of_fold,
     split_classifiers,
 )
-from plas.engine.survey import MIN_POINTS, SurveyClassifier
+from plas.engine.survey import MIN_POINTS
 from plas.labels.points import Points
 from plas.metrics import confusion_matrix, scores
 from plas.seeds import derive_seed
@@ -126,37 +128,26 @@ def choose_settings(
     auto = config.auto
     if not images or any(len(p) < MIN_POINTS for p in points):
         raise ValueError("auto needs sampled images with two points or more each")
-    folds, halves = hold_out_groups(points, image_ids, auto)
+    folds = hold_out_groups(points, image_ids, auto)
     sources = [full_resolution_features(image, config, encoder, device) for image in images]
-    classifiers = split_classifiers(
-        sources, points, (folds, halves), config, num_classes, classifier_points
-    )
+    classifiers = split_classifiers(sources, points, folds, config, num_classes, classifier_points)
     candidates = candidates_of(auto, survey=classifiers is not None)
     if not candidates:
         raise ValueError("no candidate left: 'survey' alone needs points of two classes")
     default = Candidate(auto.default_rule, auto.default_conflict_factor)
     default = default if default in candidates else candidates[0]
     truth = [p.classes for p in points]
-
-    def held_out(
-        groups: list[np.ndarray],
-        chosen: list[Candidate],
-        split: dict[int, SurveyClassifier] | None,
-    ) -> dict[Candidate, list[np.ndarray]]:
-        return out_of_fold(images, points, groups, chosen, config, encoder, device, sources, split)
-
-    predicted = held_out(folds, candidates, classifiers and classifiers[0])
+    predicted = out_of_fold(
+        images, points, folds, candidates, config, encoder, device, sources, classifiers
+    )
     winner, scored = pick(predicted, truth, default, auto.switch_margin, num_classes)
     nested = nested_choices(predicted, truth, default, auto.switch_margin, num_classes)
-    thinned = held_out(halves, list(dict.fromkeys(nested)), classifiers and classifiers[1])
     estimate = estimate_accuracy(
         [predicted[c][j] for j, c in enumerate(nested)],
-        [thinned[c][j] for j, c in enumerate(nested)],
         truth,
         num_classes,
         points_per_image=float(np.mean([len(p) for p in points])),
         given_per_image=mean_given(folds),
-        thinned_per_image=mean_given(halves),
         chosen=next(s for s in scored if s.candidate == winner),
     )
     return AutoChoice(

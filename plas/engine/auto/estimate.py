@@ -13,13 +13,14 @@ by a fixed law: the masks' error rate falls as a power of the points per image, 
 density^-b, so ``accuracy = 1 - (1 - fair) * (given / full) ** b`` (and the same for mean class
 recall). ``b`` is :data:`DENSITY_EXPONENT`, measured on the dense masks, not on the survey: the
 survey's own gain between two densities (each sampled image also scored from half of its
-points, ``accuracy_thinned``) is reported but not used, because on 80-160 held-out points it is
-noisier than the gain it would measure (on the CV folds below: 12 +- 8 points per unit of log
-density, against 9.5 +- 1.8 on the dense masks), and it added that noise and a bias to every
-estimate. A power of the error, not a straight line in log density, so the step shrinks as a
-survey's masks get better. The standard error is the fair score's (images as clusters), scaled
-by the same factor; it leaves out the exponent's own uncertainty (+-0.06, which moves a step of
-3 points by about 0.6 at 10 points per image).
+points) is noisier on 80-160 held-out points than the gain it would measure (on the CV folds
+below: 12 +- 8 points per unit of log density, against 9.5 +- 1.8 on the dense masks), and it
+added that noise and a bias to every estimate. So auto no longer measures it (it cost a fifth of
+auto's propagations); ``bench/auto_estimate.py`` still does, from its cache. A power of the
+error, not a straight line in log density, so the step shrinks as a survey's masks get better.
+The standard error is the fair score's (images as clusters), scaled by the same factor; it
+leaves out the exponent's own uncertainty (+-0.06, which moves a step of 3 points by about 0.6
+at 10 points per image).
 
 Measured (``bench/auto_estimate.py --points 10,25 --draws 3 --report-only``, EilatMixx, 3 photo
 folds x 3 point draws = 9 fold-surveys per count, 345 px), estimate minus the pixel accuracy of
@@ -66,22 +67,16 @@ class Estimate:
 
     ``accuracy_given`` is the fair score at ``given_per_image``: each sampled image scored with
     the setting chosen on the other images, so no point both chooses and scores; ``accuracy``
-    carries it to ``points_per_image`` by :data:`DENSITY_EXPONENT`. ``accuracy_thinned`` is the
-    same fair score (same images, settings and points) from half of each image's points,
-    reported only: the survey's own gain between the two densities, too noisy to carry the
-    estimate. ``accuracy_chosen`` is the winner's own held-out score, reported only
-    (optimistic: it won on those points). ``accuracy_se`` is the standard error of
-    ``accuracy``, images as clusters."""
+    carries it to ``points_per_image`` by :data:`DENSITY_EXPONENT`. ``accuracy_chosen`` is the
+    winner's own held-out score, reported only (optimistic: it won on those points).
+    ``accuracy_se`` is the standard error of ``accuracy``, images as clusters."""
 
     points_per_image: float
     given_per_image: float
-    thinned_per_image: float
     accuracy_given: float
     recall_given: float
     accuracy_chosen: float
     recall_chosen: float
-    accuracy_thinned: float
-    recall_thinned: float
     accuracy: float
     class_recall: float
     accuracy_se: float  # of accuracy, clustered by image
@@ -89,38 +84,31 @@ class Estimate:
 
 def estimate_accuracy(
     fair: Sequence[np.ndarray],
-    fair_thinned: Sequence[np.ndarray],
     truth: Sequence[np.ndarray],
     num_classes: int,
     *,
     points_per_image: float,
     given_per_image: float,
-    thinned_per_image: float,
     chosen: Score,
     exponent: float = DENSITY_EXPONENT,
 ) -> Estimate:
     """Scores at ``points_per_image`` from the nested held-out predictions per image (``fair`` at
     ``given_per_image``, each image under the setting chosen on the other images): the error
     rate of the fair score (and of its mean class recall) times (given / full) ** ``exponent``.
-    ``fair_thinned`` (at ``thinned_per_image``) and ``chosen`` (the winner's own held-out score)
-    are only reported. The standard error is the fair score's, images as clusters, times the
-    same factor."""
+    ``chosen`` (the winner's own held-out score) is only reported. The standard error is the fair
+    score's, images as clusters, times the same factor."""
     flat = np.concatenate(truth)
     high = _score(chosen.candidate, np.concatenate(fair), flat, num_classes)
-    low = _score(chosen.candidate, np.concatenate(fair_thinned), flat, num_classes)
     # The share of the error left at full density; never above 1 (more points, no worse masks).
     left = min(1.0, given_per_image / points_per_image) ** exponent
     counts = np.array([t.size for t in truth], float)
     return Estimate(
         points_per_image=points_per_image,
         given_per_image=given_per_image,
-        thinned_per_image=thinned_per_image,
         accuracy_given=high.accuracy,
         recall_given=high.class_recall,
         accuracy_chosen=chosen.accuracy,
         recall_chosen=chosen.class_recall,
-        accuracy_thinned=low.accuracy,
-        recall_thinned=low.class_recall,
         accuracy=1 - left * (1 - high.accuracy),
         class_recall=1 - left * (1 - high.class_recall),
         accuracy_se=left * clustered_standard_error(correct_per_image(fair, truth), counts),

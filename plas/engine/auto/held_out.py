@@ -1,12 +1,12 @@
 """The held-out propagation that the choice (:mod:`plas.engine.auto.choice`) and the estimate
 (:mod:`plas.engine.auto.estimate`) share, and that ``bench/auto_estimate.py`` replays.
 
-Each image's points are held out by a seeded rank (:func:`point_ranks`): in ``AutoConfig.folds``
-folds for the choice, and in halves for the estimate's thinned score. Work is shared: the
-superpixels depend on the given points and the conflict factor but not on the unlabelled rule,
-so each sampled image is propagated once per fold and factor, and every rule re-labels that
-propagation's segments (:func:`plas.engine.propagate.segment_classes`, the engine's own rule
-code); the image's features are computed once.
+Each image's points are dealt by a seeded rank (:func:`point_ranks`) into ``AutoConfig.folds``
+folds, each held out in turn; the choice and the estimate read the same held-out predictions.
+Work is shared: the superpixels depend on the given points and the conflict factor but not on
+the unlabelled rule, so each sampled image is propagated once per fold and factor, and every
+rule re-labels that propagation's segments (:func:`plas.engine.propagate.segment_classes`, the
+engine's own rule code); the image's features are computed once.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from plas.seeds import derive_seed
 
 def point_ranks(points: Points, image_id: str, seed: int) -> np.ndarray:
     """Each point's place [P] in a permutation seeded from the image id: a point is in fold
-    ``rank % folds`` and in half ``rank % 2``, so folds and halves are as even as they can be."""
+    ``rank % folds``, so the folds are as even as they can be."""
     order = np.random.default_rng(derive_seed(seed, f"auto-hold-out:{image_id}")).permutation(
         len(points)
     )
@@ -48,12 +48,13 @@ def point_ranks(points: Points, image_id: str, seed: int) -> np.ndarray:
 
 def hold_out_groups(
     points: Sequence[Points], image_ids: Sequence[str], auto: AutoConfig
-) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Each image's fold (of ``auto.folds``) and half of every point [P_i], from
-    :func:`point_ranks`: the groups the choice and the thinned score hold out in turn, for auto
-    and for ``bench/auto_estimate.py``, which records the same held-out predictions."""
-    ranks = [point_ranks(p, i, auto.seed) for p, i in zip(points, image_ids, strict=True)]
-    return [r % auto.folds for r in ranks], [r % 2 for r in ranks]
+) -> list[np.ndarray]:
+    """Each image's fold (of ``auto.folds``) of every point [P_i], from :func:`point_ranks`: the
+    groups auto holds out in turn, for auto and for ``bench/auto_estimate.py``, which records the
+    same held-out predictions."""
+    return [
+        point_ranks(p, i, auto.seed) % auto.folds for p, i in zip(points, image_ids, strict=True)
+    ]
 
 
 def _subset(points: Points, index: np.ndarray) -> Points:
@@ -71,13 +72,13 @@ def mean_given(groups: Sequence[np.ndarray]) -> float:
 def split_classifiers(
     sources: Sequence[FullResolutionFeatures],
     points: Sequence[Points],
-    splits: Sequence[Sequence[np.ndarray]],
+    groups: Sequence[np.ndarray],
     config: PropagationConfig,
     num_classes: int,
     classifier_points: tuple[np.ndarray, np.ndarray] | None,
-) -> list[dict[int, SurveyClassifier]] | None:
-    """For each split (a group per point of each image), the ``survey`` candidate's classifier
-    per held-out group, fitted on the sampled images' points outside that group and
+) -> dict[int, SurveyClassifier] | None:
+    """The ``survey`` candidate's classifier per held-out group (``groups``: a group per point of
+    each image), fitted on the sampled images' points outside that group and
     ``classifier_points`` (never on the points it is scored on); None when ``survey`` is not a
     candidate or some group's remaining points hold one class. Public because
     ``bench/auto_estimate.py`` records the same held-out predictions as auto."""
@@ -96,21 +97,18 @@ def split_classifiers(
         extra_features, extra_classes = classifier_points
     else:
         extra_features, extra_classes = features[:0], classes[:0]
-    found = []
-    for groups in splits:
-        flat = np.concatenate(groups)
-        by_group = {}
-        for group in np.unique(flat):
-            keep = flat != group
-            try:
-                by_group[int(group)] = fit_survey_classifier(
-                    np.concatenate([features[keep], extra_features]),
-                    np.concatenate([classes[keep], extra_classes]),
-                    num_classes,
-                )
-            except ValueError:
-                return None
-        found.append(by_group)
+    flat = np.concatenate(groups)
+    found = {}
+    for group in np.unique(flat):
+        keep = flat != group
+        try:
+            found[int(group)] = fit_survey_classifier(
+                np.concatenate([features[keep], extra_features]),
+                np.concatenate([classes[keep], extra_classes]),
+                num_classes,
+            )
+        except ValueError:
+            return None
     return found
 
 
@@ -198,7 +196,7 @@ def full_resolution_features(
     image: np.ndarray, config: PropagationConfig, encoder: nn.Module, device: str | torch.device
 ) -> FullResolutionFeatures:
     """The features the engine's rules read, as :func:`plas.propagate` computes them, once per
-    image for every fold, half and candidate. Public because ``bench/auto_estimate.py`` records
+    image for every fold and candidate. Public because ``bench/auto_estimate.py`` records
     the same held-out predictions as auto."""
     device = torch.device(device)
     engine = config.engine
