@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import zarr
@@ -285,6 +287,50 @@ def test_read_table_keeps_only_the_named_images_and_columns(tmp_path):
     assert sorted(picked["row"]) == [2, 3, 4]
     assert parquet.read_table(tmp_path, "points", "reef", columns, image_ids=[]).empty
     assert len(parquet.read_table(tmp_path, "points", None, columns, image_ids=["a"])) == 2
+
+
+def test_an_old_estimates_table_reads_without_its_dropped_columns_until_replaced(tmp_path):
+    """A store written before auto dropped its thinned score (estimates schema version 1, with
+    three more columns) still reads: beside a survey written now, without the dropped columns;
+    the survey's next choice replaces its row with one of the current version."""
+    row = {
+        "settings_key": "plas-auto-settings-old", "rule": "similarity", "conflict_factor": 1.0,
+        "images": 8, "held_out_points": 80, "points_per_image": 10.0, "given_per_image": 7.5,
+        "accuracy_given": 0.7, "recall_given": 0.6, "accuracy_chosen": 0.72,
+        "recall_chosen": 0.61, "estimated_accuracy": 0.72, "estimated_class_recall": 0.62,
+        "accuracy_se": 0.04,
+    }  # fmt: skip
+    dropped_after = {  # where version 1 had them
+        "given_per_image": ("thinned_per_image",),
+        "recall_chosen": ("accuracy_thinned", "recall_thinned"),
+    }
+    fields = []
+    for field in parquet.ESTIMATES_SCHEMA:
+        more = dropped_after.get(field.name, ())
+        fields += [field, *(pa.field(name, pa.float64(), nullable=False) for name in more)]
+    version_1 = pa.schema(fields, metadata={"plas.table": "estimates", "plas.schema_version": "1"})
+    folder = tmp_path / "catalog" / "estimates" / "survey=old"
+    folder.mkdir(parents=True)
+    recorded = dt.datetime(2026, 1, 1, tzinfo=dt.UTC)
+    thinned = {"thinned_per_image": 5.0, "accuracy_thinned": 0.6, "recall_thinned": 0.5}
+    old = pa.Table.from_pylist([{**row, **thinned, "recorded_at": recorded}], schema=version_1)
+    pq.write_table(old, folder / "estimate.parquet")
+    parquet.write_estimate(tmp_path, "new", {**row, "settings_key": "plas-auto-settings-new"})
+
+    both = parquet.read_estimates(tmp_path).sort_values("survey")
+    assert list(both.columns) == [*parquet.ESTIMATES_SCHEMA.names, "survey"]
+    assert both["survey"].tolist() == ["new", "old"]
+    assert both["settings_key"].tolist() == ["plas-auto-settings-new", "plas-auto-settings-old"]
+    assert both["estimated_accuracy"].tolist() == [0.72, 0.72]
+
+    parquet.write_estimate(tmp_path, "old", {**row, "estimated_accuracy": 0.75})
+    (again,) = parquet.read_estimates(tmp_path, "old").itertuples(index=False)
+    assert again.estimated_accuracy == 0.75 and again.recorded_at > recorded
+    assert [p.name for p in folder.iterdir()] == ["estimate.parquet"]
+    written = pq.read_schema(folder / "estimate.parquet")
+    version = written.metadata[b"plas.schema_version"]
+    assert version == parquet.ESTIMATES_SCHEMA.metadata[b"plas.schema_version"] != b"1"
+    assert not set(thinned) & set(written.names)
 
 
 def test_prepared_store_is_only_opened_by_writers(tmp_path):

@@ -10,8 +10,11 @@ Layout under the storage root (hive-partitioned by survey, so DuckDB/pandas/pyar
     catalog/estimates/survey=<id>/estimate.parquet      (replaced by each ``auto`` choice)
 
 Every file carries an explicit schema with ``plas.table`` and ``plas.schema_version`` in its
-metadata. Files are written under a dot-name and then renamed, so readers (which skip dot-files)
-never see a half-written part. Appends only ever add parts; ingest decides what is new.
+metadata. Readers read every part against the table's current schema, so a column that a table
+has dropped since an older part was written is left out of what they return (and a nullable
+column it has gained reads as null): a store written by older code reads as is. Files are
+written under a dot-name and then renamed, so readers (which skip dot-files) never see a
+half-written part. Appends only ever add parts; ingest decides what is new.
 """
 
 from __future__ import annotations
@@ -40,8 +43,8 @@ _LABEL = pa.dictionary(pa.int16(), pa.string())
 _TIME = pa.timestamp("us", tz="UTC")
 
 
-def _schema(table: str, fields: list[pa.Field]) -> pa.Schema:
-    return pa.schema(fields, metadata={"plas.table": table, "plas.schema_version": SCHEMA_VERSION})
+def _schema(table: str, fields: list[pa.Field], version: str = SCHEMA_VERSION) -> pa.Schema:
+    return pa.schema(fields, metadata={"plas.table": table, "plas.schema_version": version})
 
 
 IMAGES_SCHEMA = _schema(
@@ -97,7 +100,9 @@ QUARANTINE_SCHEMA = _schema(
     ],
 )
 # What ``unlabelled_rule: auto`` chose for a survey and the accuracy its masks can expect
-# (plas.engine.auto): one row per survey, replaced by each run that chooses.
+# (plas.engine.auto): one row per survey, replaced by each run that chooses. Version 2 dropped
+# version 1's thinned score (thinned_per_image, accuracy_thinned, recall_thinned), which auto no
+# longer measures; a version 1 part reads without them until a run replaces it.
 ESTIMATES_SCHEMA = _schema(
     "estimates",
     [
@@ -117,6 +122,7 @@ ESTIMATES_SCHEMA = _schema(
         pa.field("accuracy_se", pa.float64(), nullable=False),  # of the estimate, by image
         pa.field("recorded_at", _TIME),
     ],
+    version="2",
 )
 SCHEMAS = {
     "images": IMAGES_SCHEMA,
