@@ -10,6 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+import plas.cache_keys
 import plas.engine.auto.held_out as held_out_module
 import plas.images
 import plas.labels.masks
@@ -31,7 +32,13 @@ from plas.engine.pipeline import propagate
 from plas.images import read_image
 from plas.labels.points import Points
 from plas.metrics import confusion_matrix, scores
-from plas.stage_one import AUTO_SETTINGS_KEY, choose_jobs_settings, survey_jobs, survey_points_key
+from plas.stage_one import (
+    AUTO_SETTINGS_KEY,
+    ImageJob,
+    choose_jobs_settings,
+    survey_jobs,
+    survey_points_key,
+)
 from support.suim import SURVEY, add_images, ingest, suim_names, write_catalog
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -187,6 +194,17 @@ def test_a_grown_survey_chooses_again_from_a_sample_that_mostly_stays(survey, su
     grown_ids = [j.image_id for j in grown]
     grown_order = [grown_ids[i] for i in sample_order(grown_ids, [24] * 5, 0)]
     assert [i for i in grown_order if i in order] == order  # the new image only slots in
+
+
+def test_the_cached_choice_is_keyed_by_the_code_version(monkeypatch):
+    """The flow caches the pickled AutoChoice under this key: code that changes its shape (or
+    anything else) must miss, never unpickle an old choice into the new classes. The key holds
+    the code version itself, besides the job keys that hold it too."""
+    one = Points(np.array([1, 2]), np.array([3, 4]), np.array([0, 1]))
+    jobs = [ImageJob("a", "a.jpg", "a.jpg", one, key="mask-key")]
+    key = survey_points_key(AUTO_SETTINGS_KEY, jobs)
+    monkeypatch.setattr(plas.cache_keys, "code_version", lambda: "0.0.0+src.edited")
+    assert survey_points_key(AUTO_SETTINGS_KEY, jobs) != key
 
 
 def test_two_points_are_one_each_side_and_too_few_points_are_refused():
