@@ -27,7 +27,7 @@ def serve(n_workers: int, threads_per_worker: int, address_file: Path) -> None:
         {
             **runtime.FLOW_PROCESS_SETTINGS,
             **runtime.LOCAL_CLUSTER_SETTINGS,
-            **runtime.NANNY_SETTINGS,
+            **runtime.ENGINE_WORKER_SETTINGS,
         }
     )
     with LocalCluster(

@@ -111,7 +111,7 @@ def dask_client(
     elif plan.kind == "local-cuda":
         from dask_cuda import LocalCUDACluster
 
-        dask.config.set(NANNY_SETTINGS)
+        dask.config.set(ENGINE_WORKER_SETTINGS)
         cluster = LocalCUDACluster(
             n_workers=plan.n_workers, resources={GPU_RESOURCE: 1}, dashboard_address=None
         )
@@ -150,13 +150,22 @@ LOCAL_CLUSTER_SETTINGS = {
 }
 
 
-# Dask's nannies start every worker with MALLOC_TRIM_THRESHOLD_=65536, so that a worker hands
-# freed memory back to the OS at once. Setting it also fixes glibc's mmap threshold at 128 KB:
-# every large tensor the engine frees is unmapped, and faulted in again page by page at its next
-# use. In such a worker the engine took 1.00 s per demo image against 0.63 (one thread, AMD
-# EPYC; 100,000 page faults per image against a few thousand). Unset, glibc's own adaptive
-# thresholds apply, as in any other process. Every nanny this project starts gets this setting.
-NANNY_SETTINGS = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+# What every Dask worker that runs the engine needs, on any cluster PLAS starts (local, CUDA or
+# from deploy/clusters):
+# - Dask's nannies start every worker with MALLOC_TRIM_THRESHOLD_=65536, so that a worker hands
+#   freed memory back to the OS at once. Setting it also fixes glibc's mmap threshold at 128 KB:
+#   every large tensor the engine frees is unmapped, and faulted in again page by page at its
+#   next use. In such a worker the engine took 1.00 s per demo image against 0.63 (one thread,
+#   AMD EPYC; 100,000 page faults per image against a few thousand). Unset, glibc's own adaptive
+#   thresholds apply, as in any other process.
+# - Each worker's statistical profiler (the dashboard's profile page) walks every task thread's
+#   stack every 10 ms. With it, the engine took 1.213 s per demo image in the workers against
+#   1.125 without (60 images, 2 workers, two pairs of runs, AMD EPYC), and two idle workers took
+#   10.3 % of a core against 0.9.
+ENGINE_WORKER_SETTINGS = {
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.worker.profile.enabled": False,
+}
 
 
 class LocalClusterProcess:

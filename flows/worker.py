@@ -79,7 +79,7 @@ class EncoderPlugin(WorkerPlugin):
                 "MALLOC_TRIM_THRESHOLD_=%s in this worker's environment (Dask's nannies set it "
                 "unless told otherwise) makes the CPU engine about 1.6x slower; set the Dask "
                 "config distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_ to null where "
-                "the workers start (see plas_flows.runtime.NANNY_SETTINGS)",
+                "the workers start (see plas_flows.runtime.ENGINE_WORKER_SETTINGS)",
                 os.environ["MALLOC_TRIM_THRESHOLD_"],
             )
 

@@ -380,7 +380,8 @@ def test_a_local_cluster_stops_with_the_process_that_started_it():
 def test_local_cluster_workers_and_nannies_run_the_slowed_housekeeping(cluster, scheduler):
     """The settings reach the worker processes, a worker its nanny restarts after a crash too,
     and the scheduler in the cluster's own process; each worker gets its share of the CPUs,
-    glibc's own memory thresholds and, as this process, Arrow's system allocator."""
+    glibc's own memory thresholds, no stack profiler and, as this process, Arrow's system
+    allocator."""
     import dask
     import pyarrow
 
@@ -398,6 +399,9 @@ def test_local_cluster_workers_and_nannies_run_the_slowed_housekeeping(cluster, 
         assert set(trim.values()) == {None}
         pools = client.run(lambda: pyarrow.default_memory_pool().backend_name)
         assert set(pools.values()) == {"system"}
+        # Dask's statistical profiler would sample the engine's threads every 10 ms.
+        profiling = client.run(lambda dask_worker: "profile" in dask_worker.periodic_callbacks)
+        assert set(profiling.values()) == {False}
 
     assert pyarrow.default_memory_pool().backend_name == "system"
     assert_every_worker_has_them()

@@ -44,10 +44,10 @@ def cluster_class(kind: str) -> type:
 def main(spec_path: str) -> None:
     import dask
 
-    from plas_flows.runtime import NANNY_SETTINGS
+    from plas_flows.runtime import ENGINE_WORKER_SETTINGS
 
     spec = yaml.safe_load(Path(spec_path).read_text())
-    dask.config.set(NANNY_SETTINGS)  # the engine's memory stays mapped (see NANNY_SETTINGS)
+    dask.config.set(ENGINE_WORKER_SETTINGS)  # memory stays mapped, no stack profiler
     cluster = cluster_class(spec["kind"])(**spec.get("options", {}))
     if spec.get("scale"):
         cluster.scale(spec["scale"])
