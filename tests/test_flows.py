@@ -299,6 +299,32 @@ def count_catalog_loads(monkeypatch: pytest.MonkeyPatch) -> list[str]:
     return loads
 
 
+def test_a_run_reads_no_table_that_grows_with_the_survey_in_the_flow_process(
+    tmp_path, suim_dir, prefect_api, scheduler, monkeypatch
+):
+    """The survey's points table (every point, with its codes and annotators) is read on the
+    workers only: the jobs, the choice and the report's overlays all need it, and any of them
+    reading it here grew the flow's memory with the survey (the overlays by 29 MB at 2,000
+    images)."""
+    from plas_flows.params import ReprocessParams
+    from plas_flows.reprocess import reprocess_archive
+
+    catalog = write_catalog(tmp_path, suim_dir, n_images=2)
+    real = parquet.read_table
+    tables: list[str] = []
+
+    def recorded(root, table, *args, **kwargs):
+        tables.append(table)
+        return real(root, table, *args, **kwargs)
+
+    monkeypatch.setattr(parquet, "read_table", recorded)
+    result = reprocess_archive(ReprocessParams(catalog=str(catalog), train=False))
+    assert result.propagation[SURVEY].computed == 2
+    assert len(list(Path(load_catalog(catalog).storage.root, "reports", SURVEY).glob("*.png"))) == 2
+    assert "images" in tables  # the spy sees this process's reads
+    assert "points" not in tables
+
+
 def test_each_flow_run_reads_the_catalog_once(
     tmp_path, suim_dir, prefect_api, scheduler, monkeypatch
 ):
