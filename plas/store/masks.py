@@ -19,10 +19,10 @@ as is)::
 Why one array per image: surveys mix image sizes, and one image = one array = one chunk means
 one writer per chunk, the only pattern Zarr v3 makes safe for concurrent processes, with no
 shared array metadata to update. The mask and its agreement share the chunk because every zarr
-node costs a write of its own (one array and an attribute update take about 7 ms of CPU, where
-layout 1's group with two arrays took about 18). A crashed write is never read as whole: the
-array is created marked ``complete: false`` with its data, and only then set ``complete: true``
-(the attribute file is replaced whole); readers refuse arrays that are not complete.
+node costs writes and checks of its own: a mask write now takes about 9 ms of CPU, where layout
+1's group with two arrays took about 19. A crashed write is never read as whole: the array is
+created marked ``complete: false`` with its data, and only then set ``complete: true`` (the
+attribute file is replaced whole); readers refuse arrays that are not complete.
 
 Layout 1 stores (a group per image holding ``mask`` and ``agreement`` arrays) are still read,
 and a rewrite of such an image replaces its group with an array.
