@@ -36,6 +36,7 @@ survey's own slope: +6.1 +- 7.1 [7.0] and +2.5 +- 4.5 [4.2]); at 25 points -0.8 
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import pickle
 import sys
@@ -211,9 +212,9 @@ def replay(record: SurveyRecord, max_images: int, num_classes: int) -> dict[str,
 
     nested = [on_folds[c][j] for j, c in enumerate(chosen_per_image)]
     nested_thin = [on_halves[c][j] for j, c in enumerate(chosen_per_image)]
-    shipped = estimate_accuracy(
-        nested, truth, num_classes, points_per_image=points_per_image, given_per_image=given,
-        chosen=next(s for s in scored if s.candidate == winner),
+    estimate = functools.partial(
+        estimate_accuracy, nested, truth, num_classes, points_per_image=points_per_image,
+        given_per_image=given, chosen=next(s for s in scored if s.candidate == winner),
     )  # fmt: skip
     counts = np.array([t.size for t in truth], float)
     measured = scores(sum(record.confusion[winner]))
@@ -222,11 +223,11 @@ def replay(record: SurveyRecord, max_images: int, num_classes: int) -> dict[str,
         "winner": winner,
         "measured": (measured.pa, measured.mpa),
         "measured_tile_mean": per_tile,
-        "shipped": shipped,
+        "shipped": estimate(),
+        "estimate": estimate,  # the shipped law, with another exponent if given one
         "fair": pooled(nested),
         "fair_thin": pooled(nested_thin),
         "reach": math.log(points_per_image / given) / math.log(given / thinned),
-        "left_log": math.log(given / points_per_image),
         "images": len(truth),
         "se_fair": clustered_standard_error(correct_per_image(nested, truth), counts),
     }
@@ -247,13 +248,13 @@ def estimators(
             for h, lo in zip(r["fair"], r["fair_thin"], strict=True)
         )
 
-    left = math.exp(exponent * r["left_log"])
+    cv = r["estimate"](exponent=exponent)
     return {
         f"power law, b {DENSITY_EXPONENT:g} (shipped)": (
             r["shipped"].accuracy,
             r["shipped"].class_recall,
         ),
-        "power law, b (cv)": tuple(1 - left * (1 - v) for v in r["fair"]),
+        "power law, b (cv)": (cv.accuracy, cv.class_recall),
         "own slope, >= 0 (before)": slope(),
         "own slope x k (cv)": slope(shrink),
         "no density step": tuple(r["fair"]),
