@@ -48,7 +48,7 @@ from plas.labels.table import POINT_COLUMNS
 from plas.quarantine import Rejection
 from plas.store import parquet
 from plas.store.archive import ArchiveError, Member, iter_members
-from plas.store.masks import MaskStore
+from plas.store.masks import MaskStore, MaskToWrite
 
 MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".gif")
 MASKS_PER_CALL = 32  # mask files a decode-and-store call gets: its bytes travel with it
@@ -509,32 +509,44 @@ class _MaskWriter:
     sample: SamplePoints | None
 
     def __call__(self, items: list[tuple[_Target, Member]]) -> list[_StoredMask | Rejection]:
-        """One result per item, in order: what was stored, or why the file was refused."""
-        results: list[_StoredMask | Rejection] = []
-        with MaskStore(self.root).deferred_index() as store:  # one index file per call
-            for target, item in items:
-                try:
-                    mask = decode_mask(
-                        item.data, self.masks, self.original, self.remap, name=item.name
-                    )
-                except ImageError as error:
-                    results.append(Rejection(self.masks.path, item.name, None, error.reason))
-                    continue
-                if mask.shape != (target.height, target.width):
-                    reason = (
-                        f"mask is {mask.shape[0]}x{mask.shape[1]} but image {target.name} is "
-                        f"{target.height}x{target.width}"
-                    )
-                    results.append(Rejection(self.masks.path, item.name, None, reason))
-                    continue
-                store.write(self.survey.id, target.image_id, mask, None, self.attrs, kind=self.kind)
-                drawn = (
-                    None
-                    if self.sample is None
-                    else sample_points(mask, self.sample.n, self.sample.seed)
-                )
-                results.append(_StoredMask(target, item.uri, drawn))
-        return results
+        """One result per item, in order: what was stored, or why the file was refused. The
+        block's masks go to the store in one call, with one index file."""
+        checked = [(target, item, self._checked_mask(target, item)) for target, item in items]
+        MaskStore(self.root).write_many(
+            self.survey.id,
+            [
+                MaskToWrite(target.image_id, mask, None, self.attrs)
+                for target, _, mask in checked
+                if not isinstance(mask, Rejection)
+            ],
+            kind=self.kind,
+        )
+        return [
+            mask
+            if isinstance(mask, Rejection)
+            else _StoredMask(
+                target,
+                item.uri,
+                None
+                if self.sample is None
+                else sample_points(mask, self.sample.n, self.sample.seed),
+            )
+            for target, item, mask in checked
+        ]
+
+    def _checked_mask(self, target: _Target, item: Member) -> np.ndarray | Rejection:
+        """The mask file decoded, or why it cannot be the target image's mask."""
+        try:
+            mask = decode_mask(item.data, self.masks, self.original, self.remap, name=item.name)
+        except ImageError as error:
+            return Rejection(self.masks.path, item.name, None, error.reason)
+        if mask.shape != (target.height, target.width):
+            reason = (
+                f"mask is {mask.shape[0]}x{mask.shape[1]} but image {target.name} is "
+                f"{target.height}x{target.width}"
+            )
+            return Rejection(self.masks.path, item.name, None, reason)
+        return mask
 
 
 def _store_masks(

@@ -14,12 +14,13 @@ import pytest
 import zarr
 from distributed import Client, LocalCluster
 from PIL import Image
+from zarr.core.group import AsyncGroup
 
 from plas.config import PropagationConfig
 from plas.labels.labelset import LabelSet
 from plas.report.export import export_masks
 from plas.store import parquet
-from plas.store.masks import MaskStore
+from plas.store.masks import MaskStore, MaskToWrite
 from plas.version import code_version
 
 LABELS = LabelSet.from_codes(["Sand", "Porit", "CCA"])
@@ -368,14 +369,14 @@ def test_the_index_names_the_key_of_complete_masks_only(tmp_path, monkeypatch):
     store.write("reef", image_id(1), mask, agreement, {"cache_key": "key-1"})
     assert store.index(survey="reef")["cache_key"].tolist() == ["key-1"]
 
-    create_array = zarr.Group.create_array
+    create_array = AsyncGroup.create_array
 
-    def dies_replacing(self, *args, overwrite=False, **kwargs):
+    async def dies_replacing(self, *args, overwrite=False, **kwargs):
         if overwrite:
             raise OSError("disk gone")
-        return create_array(self, *args, overwrite=overwrite, **kwargs)
+        return await create_array(self, *args, overwrite=overwrite, **kwargs)
 
-    monkeypatch.setattr(zarr.Group, "create_array", dies_replacing)
+    monkeypatch.setattr(AsyncGroup, "create_array", dies_replacing)
     with pytest.raises(OSError, match="disk gone"):
         MaskStore(tmp_path).write("reef", image_id(1), mask, agreement, {"cache_key": "key-1"})
     monkeypatch.undo()
@@ -397,7 +398,7 @@ def test_deferred_index_rows_leave_together_even_when_the_block_fails(tmp_path, 
     store.write("reef", image_id(9), mask, agreement, {"cache_key": "old"})
     assert len(index_files(tmp_path)) == 1
 
-    def dies(*args, **kwargs):
+    async def dies(*args, **kwargs):
         raise OSError("disk gone")
 
     with pytest.raises(OSError, match="disk gone"), store.deferred_index():
@@ -410,7 +411,7 @@ def test_deferred_index_rows_leave_together_even_when_the_block_fails(tmp_path, 
         assert list(during["image_id"]) == [image_id(9)]  # the deferred rows are not out yet
         assert during["cache_key"].isna().all()  # and the rewritten mask's old key is gone
         assert len(index_files(tmp_path)) == 2  # the rewrite's invalidation, nothing deferred
-        monkeypatch.setattr(zarr.Group, "create_array", dies)
+        monkeypatch.setattr(AsyncGroup, "create_array", dies)
         store.write("reef", image_id(3), mask, agreement, {"cache_key": "key-3"})
     monkeypatch.undo()
 
@@ -424,3 +425,41 @@ def test_deferred_index_rows_leave_together_even_when_the_block_fails(tmp_path, 
     assert not MaskStore(tmp_path).has("reef", image_id(3))
     store.compact_index()
     assert len(index_files(tmp_path)) == 1
+
+
+def test_a_block_of_writes_keeps_every_mask_but_the_one_that_failed(tmp_path, monkeypatch):
+    """write_many creates the block's new arrays together: a rewrite among them still replaces
+    the stored mask, a failure of one leaves the others complete and in one index file, and
+    the failure is raised afterwards."""
+    store = MaskStore(tmp_path)
+    old, _ = random_mask(3, (20, 30))
+    store.write("reef", image_id(1), old, None, {"cache_key": "old"})
+    masks = {seed: random_mask(seed, (20, 30))[0] for seed in (1, 2, 3, 4)}
+    create_array = AsyncGroup.create_array
+
+    async def dies_for_image_3(self, name, *args, **kwargs):
+        if name.endswith(image_id(3)):
+            raise OSError("disk gone")
+        return await create_array(self, name, *args, **kwargs)
+
+    monkeypatch.setattr(AsyncGroup, "create_array", dies_for_image_3)
+    block = [MaskToWrite(image_id(s), m, m, {"cache_key": f"key-{s}"}) for s, m in masks.items()]
+    files_before = len(index_files(tmp_path))
+    with pytest.raises(OSError, match="disk gone"):
+        store.write_many("reef", block)
+    monkeypatch.undo()
+
+    reopened = MaskStore(tmp_path)
+    for seed in (1, 2, 4):
+        mask, agreement = reopened.read("reef", image_id(seed))
+        np.testing.assert_array_equal(mask, masks[seed])
+        np.testing.assert_array_equal(agreement, masks[seed])
+    assert not reopened.has("reef", image_id(3))
+    index = reopened.index(survey="reef")
+    assert dict(zip(index["image_id"], index["cache_key"])) == {
+        image_id(1): "key-1",
+        image_id(2): "key-2",
+        image_id(4): "key-4",
+    }
+    # the rewrite's invalidation of the old key, then one file for the three written masks
+    assert len(index_files(tmp_path)) == files_before + 2

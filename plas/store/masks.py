@@ -19,10 +19,11 @@ as is)::
 Why one array per image: surveys mix image sizes, and one image = one array = one chunk means
 one writer per chunk, the only pattern Zarr v3 makes safe for concurrent processes, with no
 shared array metadata to update. The mask and its agreement share the chunk because every zarr
-node costs writes and checks of its own: a mask write now takes about 9 ms of CPU, where layout
-1's group with two arrays took about 19. A crashed write is never read as whole: the array is
-created marked ``complete: false`` with its data, and only then set ``complete: true`` (the
-attribute file is replaced whole); readers refuse arrays that are not complete.
+node costs writes and checks of its own: a mask write takes about 7 ms of CPU (5-6 in a block
+of :meth:`MaskStore.write_many`), where layout 1's group with two arrays took about 19. A
+crashed write is never read as whole: the array is created marked ``complete: false`` with its
+data, and only then set ``complete: true`` (the attribute file is replaced whole); readers
+refuse arrays that are not complete.
 
 Layout 1 stores (a group per image holding ``mask`` and ``agreement`` arrays) are still read,
 and a rewrite of such an image replaces its group with an array.
@@ -41,12 +42,14 @@ in xarray or zarr with ``consolidated=False`` / ``use_consolidated=False``.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import datetime as dt
 import json
 import re
 import uuid
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Coroutine, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path, PurePath
 from typing import Any
 
@@ -57,6 +60,9 @@ import pyarrow.dataset as ds
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 import zarr
+import zarr.api.asynchronous
+from zarr.core.group import AsyncGroup
+from zarr.core.sync import sync
 from zarr.errors import ContainsArrayError, ContainsGroupError
 
 from plas.labels import IGNORE
@@ -87,6 +93,22 @@ INDEX_SCHEMA = pa.schema(
     metadata={"plas.table": "mask_index", "plas.schema_version": SCHEMA_VERSION},
 )
 _INDEX_PARTITIONS = pa.schema([("kind", pa.string()), ("survey", pa.string())])
+
+
+async def _gathered(calls: list[Coroutine[Any, Any, None]]) -> list[None | BaseException]:
+    """Run ``calls`` at once on zarr's event loop; each one's failure is returned, not raised."""
+    return await asyncio.gather(*calls, return_exceptions=True)
+
+
+@dataclass(frozen=True)
+class MaskToWrite:
+    """One image's mask for :meth:`MaskStore.write_many`: uint8 [H, W] class indices, the
+    ensemble's agreement (uint8 [H, W] or None) and the caller's attributes."""
+
+    image_id: str
+    mask: np.ndarray
+    agreement: np.ndarray | None = None
+    attrs: Mapping[str, Any] | None = None
 
 
 def _check_name(what: str, value: str) -> str:
@@ -136,13 +158,20 @@ class MaskStore:
             self.index_uri = f"{text}/{CATALOG_DIR}/mask_index"
         self.root_uri = text
         self._group: zarr.Group | None = None
+        self._async_group: AsyncGroup | None = None
         # Survey groups this instance has already made sure of (a write need not reopen them).
         self._surveys_ready: set[tuple[str, str, str]] = set()
         # Index rows of completed writes inside deferred_index(), by (kind, survey).
         self._deferred_rows: dict[tuple[str, str], list[pa.Table]] | None = None
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "_group": None, "_surveys_ready": set(), "_deferred_rows": None}
+        return {
+            **self.__dict__,
+            "_group": None,
+            "_async_group": None,
+            "_surveys_ready": set(),
+            "_deferred_rows": None,
+        }
 
     def __repr__(self) -> str:
         return f"MaskStore({self.root_uri!r})"
@@ -150,10 +179,19 @@ class MaskStore:
     @property
     def group(self) -> zarr.Group:
         if self._group is None:
-            self._group = zarr.open_group(self.zarr_uri, mode="a", use_consolidated=False)
+            self._group = zarr.Group(self.async_group)
             if self._group.attrs.get("plas_layout") != LAYOUT_VERSION:
                 self._group.update_attributes({"plas_layout": LAYOUT_VERSION})
         return self._group
+
+    @property
+    def async_group(self) -> AsyncGroup:
+        """The root group for zarr's asynchronous calls, which :meth:`write_many` gathers."""
+        if self._async_group is None:
+            self._async_group = sync(
+                zarr.api.asynchronous.open_group(self.zarr_uri, mode="a", use_consolidated=False)
+            )
+        return self._async_group
 
     @staticmethod
     def location(survey: str, image_id: str, kind: str = "propagated") -> str:
@@ -173,50 +211,88 @@ class MaskStore:
     ) -> str:
         """Store ``mask`` (uint8 [H, W]) and ``agreement`` (uint8 [H, W] or None) for one image;
         returns its location. Rewriting an image replaces it; one writer per image at a time."""
-        location = self.location(survey, image_id, kind)
-        mask = np.ascontiguousarray(mask)
+        (location,) = self.write_many(
+            survey, [MaskToWrite(image_id, mask, agreement, attrs)], kind=kind
+        )
+        return location
+
+    def write_many(
+        self, survey: str, masks: Sequence[MaskToWrite], *, kind: str = "propagated"
+    ) -> list[str]:
+        """Store several images' masks as :meth:`write` does one; returns their locations.
+
+        The new images' arrays are created together, in one pass through zarr's event loop:
+        in blocks of 32 an imported mask cost 5.1-6.0 ms of CPU against 6.6-7.0 one at a time
+        (240x320, AMD EPYC). Each image is complete on its own, so a failure (raised once the
+        others are done) loses only its own mask; rewrites of stored images go one at a time."""
+        prepared = [self._prepared(survey, item, kind) for item in masks]
+        outcomes = sync(
+            _gathered([self._create_complete(loc, bands, meta) for _, loc, bands, meta in prepared])
+        )
+        rows, failure = [], None
+        for (image_id, location, bands, meta), outcome in zip(prepared, outcomes, strict=True):
+            if isinstance(outcome, ContainsArrayError | ContainsGroupError):
+                outcome = self._rewrite(kind, survey, image_id, location, bands, meta)
+            if isinstance(outcome, BaseException):
+                failure = failure or outcome
+                continue
+            rows.append(self._index_row(image_id, location, meta, dt.datetime.now(dt.UTC)))
+        if rows:
+            if self._deferred_rows is None:
+                self._write_index_rows(kind, survey, pa.concat_tables(rows))
+            else:
+                self._deferred_rows.setdefault((kind, survey), []).extend(rows)
+        if failure is not None:
+            raise failure
+        return [location for _, location, _, _ in prepared]
+
+    def _prepared(
+        self, survey: str, item: MaskToWrite, kind: str
+    ) -> tuple[str, str, np.ndarray, dict[str, Any]]:
+        """(image id, location, bands uint8 [band, H, W], attributes) of one checked mask."""
+        location = self.location(survey, item.image_id, kind)
+        mask = np.ascontiguousarray(item.mask)
         if mask.ndim != 2 or mask.dtype != np.uint8:
             raise ValueError(f"mask must be uint8 [H, W], got {mask.dtype} {mask.shape}")
+        agreement = item.agreement
         if agreement is not None:
             agreement = np.ascontiguousarray(agreement)
             if agreement.shape != mask.shape or agreement.dtype != np.uint8:
                 raise ValueError(
                     f"agreement must be uint8 {mask.shape}, got {agreement.dtype} {agreement.shape}"
                 )
-        user = dict(_jsonable(dict(attrs or {})))
-        written_at = dt.datetime.now(dt.UTC)
+        user = dict(_jsonable(dict(item.attrs or {})))
         height, width = mask.shape
+        bands = mask[None] if agreement is None else np.stack([mask, agreement])
         meta = {
             **user,
             "method": user.get("method", "unspecified"),
             "parameters": user.get("parameters", {}),
             "code_version": code_version(),
-            "written_at": written_at.isoformat(),
+            "written_at": dt.datetime.now(dt.UTC).isoformat(),
             "height": height,
             "width": width,
             "has_agreement": agreement is not None,
+            "bands": list(BANDS[: len(bands)]),
         }
         self._ensure_survey_group(kind, survey, user.get("labelset"))
-        bands = mask[None] if agreement is None else np.stack([mask, agreement])
-        meta["bands"] = list(BANDS[: len(bands)])
-        try:  # a new image (the common case) costs no lookup first
-            array = self._create_incomplete(location, bands, meta, overwrite=False)
-        except (ContainsArrayError, ContainsGroupError):  # written before, or a moment ago
+        return item.image_id, location, bands, meta
+
+    def _rewrite(
+        self, kind: str, survey: str, image_id: str, location: str, bands: np.ndarray, meta: dict
+    ) -> None | BaseException:
+        """Replace what is stored at ``location``: until the new mask completes, the index must
+        not name the old mask's key, or a run after a crash here would skip an incomplete
+        image. Returns the failure rather than raising it, as the batch's own creations do."""
+        try:
             if self.group[location].attrs.get("complete") is True:
-                # A rewrite: until it completes, the index must not name the old mask's key,
-                # or a run after a crash here would skip an incomplete image.
-                invalid = self._index_row(
-                    image_id, location, {**meta, "cache_key": None}, written_at
-                )
+                stamp = dt.datetime.fromisoformat(meta["written_at"])
+                invalid = self._index_row(image_id, location, {**meta, "cache_key": None}, stamp)
                 self._write_index_rows(kind, survey, invalid)
-            array = self._create_incomplete(location, bands, meta, overwrite=True)
-        array.update_attributes({"complete": True})
-        row = self._index_row(image_id, location, meta, dt.datetime.now(dt.UTC))
-        if self._deferred_rows is None:
-            self._write_index_rows(kind, survey, row)
-        else:
-            self._deferred_rows.setdefault((kind, survey), []).append(row)
-        return location
+            sync(self._create_complete(location, bands, meta, overwrite=True))
+        except Exception as error:  # handed back to write_many, which raises it
+            return error
+        return None
 
     @contextlib.contextmanager
     def deferred_index(self) -> Iterator[MaskStore]:
@@ -235,12 +311,14 @@ class MaskStore:
             for (kind, survey), rows in deferred.items():
                 self._write_index_rows(kind, survey, pa.concat_tables(rows))
 
-    def _create_incomplete(
-        self, path: str, bands: np.ndarray, meta: dict, *, overwrite: bool
-    ) -> zarr.Array:
-        """The image's array with its data, marked incomplete; ``overwrite`` replaces whatever
-        is at ``path`` (an earlier array, or a layout 1 group)."""
-        return self.group.create_array(
+    async def _create_complete(
+        self, path: str, bands: np.ndarray, meta: dict, *, overwrite: bool = False
+    ) -> None:
+        """The image's array with its data, marked incomplete, then complete; ``overwrite``
+        replaces whatever is at ``path`` (an earlier array, or a layout 1 group). Every chunk
+        is written, even one that equals the fill value: that spares zarr a comparison of the
+        whole mask, and a mask of nothing but unlabelled pixels reads the same either way."""
+        array = await self.async_group.create_array(
             path,
             data=bands,
             chunks=bands.shape,
@@ -248,7 +326,9 @@ class MaskStore:
             dimension_names=("band", "y", "x"),
             attributes={**meta, "complete": False},
             overwrite=overwrite,
+            config={"write_empty_chunks": True},
         )
+        await array.update_attributes({"complete": True})
 
     def _require_group(self, path: str) -> zarr.Group:
         """Open or create a group; another process creating it at the same moment is fine."""
