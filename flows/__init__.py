@@ -19,6 +19,12 @@ FLOW_MALLOC_ARENAS = 2
 # The embedded (serverless) mode starts a temporary Prefect server; on a busy laptop or CI runner
 # its default 20 s start-up allowance is too short. Set before Prefect reads its settings.
 os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
+# That temporary server lives for one run and holds no automations, yet its triggers service
+# evaluated them every few seconds: idle, the server took 2.6-2.7 % of a core without it and
+# 2.8-3.1 % with it (AMD EPYC, 30 s each, twice), taken from the cores the workers compute on.
+# Only servers started from a process that imported this package inherit it; a Prefect server
+# started on its own (deploy/README.md) keeps its automations.
+os.environ.setdefault("PREFECT_SERVER_SERVICES_TRIGGERS_ENABLED", "false")
 
 # The flow process reads small Parquet tables from many threads (Prefect's task threads), and
 # Arrow's default pool (mimalloc) keeps what each thread freed: the flow's peak memory grew by
