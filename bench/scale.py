@@ -10,7 +10,9 @@ seconds per image and their memory after the run; the flow process's peak RSS (r
 run); an unchanged rerun; and, at the largest size, the survey grown by 10 %. The engine alone is
 measured before and after the runs, because a VM's speed can drift within the hour.
 After every run the store must hold one complete mask per image and the points table every
-point row of the export. Prints one table.
+point row of the export. The surveys are made, and the stores checked, in a helper process, so
+that the flow process's peak memory is the flow's alone (they read the 110,000-row point
+export with pandas, and glibc keeps what that freed). Prints one table.
 
 The demo generator draws one image in a third of a second, so the survey is made of
 ``--distinct`` generated images, each repeated with one pixel changed: every image has its
@@ -22,12 +24,14 @@ own content hash (the pipeline's image id) and its own mask.
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import shutil
 import subprocess
 import sys
 import textwrap
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -241,8 +245,13 @@ def main() -> None:
     sizes = [int(s) for s in args.sizes.split(",")]
     grown = sizes[-1] + sizes[-1] // 10
     work = offline_workspace("plas-bench-scale-")
+    helper = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+
+    def in_helper(function, *arguments):
+        return helper.submit(function, *arguments).result()
+
     started = time.perf_counter()
-    archive = make_archive(work / "archive", grown, min(args.distinct, grown))
+    archive = in_helper(make_archive, work / "archive", grown, min(args.distinct, grown))
     print(f"archive of {grown} images made in {time.perf_counter() - started:.0f} s", flush=True)
     alone_before = engine_alone(archive, args.engine_images)
 
@@ -251,34 +260,35 @@ def main() -> None:
     rows = []
     with runtime.local_cluster(args.workers) as cluster:
         os.environ[runtime.SCHEDULER_ENV] = cluster.scheduler_address
-        warm = write_catalog(subset(archive, work / "warm", 2), work / "warm-root", args.workers)
-        run_pipeline(warm)  # workers import torch and build the encoder once, as in service
-        warm_rss = worker_rss_mb()
+        warm_survey = in_helper(subset, archive, work / "warm", 2)
+        run_pipeline(write_catalog(warm_survey, work / "warm-root", args.workers))
+        warm_rss = worker_rss_mb()  # workers import torch and build the encoder once, as in service
         for size in sizes:
-            survey = subset(archive, work / f"survey-{size}", size)
+            survey = in_helper(subset, archive, work / f"survey-{size}", size)
             catalog = write_catalog(survey, work / f"root-{size}", args.workers)
             wall, result, rss, cpu = run_pipeline(catalog)
             summary = result.propagation[SURVEY]
             stages = (result.ingest[SURVEY].seconds, summary.seconds)
             workers_rss = worker_rss_mb()
-            check_complete(catalog, size)
+            in_helper(check_complete, catalog, size)
             rerun, again, _, _ = run_pipeline(catalog)
             assert again.propagation[SURVEY].computed == 0, again
             grown_wall = grown_computed = None
             if size == sizes[-1]:
-                survey = subset(archive, survey, grown)  # the same folder, 10 % more images
+                in_helper(subset, archive, survey, grown)  # the same folder, 10 % more images
                 grown_wall, bigger, _, _ = run_pipeline(catalog)
                 grown_computed = bigger.propagation[SURVEY].computed
-                check_complete(catalog, grown)
+                in_helper(check_complete, catalog, grown)
             engine_workers = summary.engine_seconds_per_image
             engine_seconds = engine_workers * summary.computed
             overhead = (wall * args.workers - engine_seconds) / engine_seconds
-            orchestration = 100 * (cpu["flow"] + cpu["server"]) / wall
+            flow_cpu, server_cpu = (100 * cpu[role] / wall for role in ("flow", "server"))
             rows.append((size, wall, *stages, summary.shards, engine_workers, overhead, rss, rerun,
-                         grown_wall, grown_computed, orchestration, cpu["workers"] / size,
+                         grown_wall, grown_computed, flow_cpu, server_cpu, cpu["workers"] / size,
                          workers_rss))  # fmt: skip
             print(f"{size} images done: {wall:.1f} s", flush=True)
         del os.environ[runtime.SCHEDULER_ENV]
+    helper.shutdown()
     alone_after = engine_alone(archive, args.engine_images)
     side_by_side = engine_alone(archive, args.engine_images, copies=args.workers)
     alone = (alone_before + alone_after) / 2  # the machine's speed may drift during the runs
@@ -292,21 +302,23 @@ def main() -> None:
         "| images | wall s | ingest s | propagation s | Prefect tasks | wall s/image | "
         "target (engine alone / workers) | engine s/image "
         "in workers | vs alone | overhead % | flow peak RSS MB | rerun wall s | "
-        "grown +10 % wall s (computed) | flow + server CPU, % of a core | worker CPU s/image | "
+        "grown +10 % wall s (computed) | flow and Dask scheduler CPU, % of a core | "
+        "Prefect server CPU, % of a core | "
+        "worker CPU s/image | "
         "worker RSS MB |"
     )
     print(
         "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- "
-        "| ---: | ---: | ---: |"
+        "| ---: | ---: | ---: | ---: |"
     )
     for (size, wall, ingest, propagation, tasks, on_workers, overhead, rss, rerun, grown_wall,
-         computed, orchestration, worker_cpu, workers_rss) in rows:  # fmt: skip
+         computed, flow_cpu, server_cpu, worker_cpu, workers_rss) in rows:  # fmt: skip
         grown_text = "" if grown_wall is None else f"{grown_wall:.1f} ({computed})"
         print(
             f"| {size} | {wall:.1f} | {ingest:.1f} | {propagation:.1f} | {tasks} | "
             f"{wall / size:.3f} | {alone / args.workers:.3f} | "
             f"{on_workers:.3f} | {on_workers / alone:.2f}x | {100 * overhead:.1f} | {rss:.0f} | "
-            f"{rerun:.1f} | {grown_text} | {orchestration:.1f} | {worker_cpu:.3f} | "
+            f"{rerun:.1f} | {grown_text} | {flow_cpu:.1f} | {server_cpu:.1f} | {worker_cpu:.3f} | "
             f"{workers_rss:.0f} |"
         )
 
