@@ -14,7 +14,6 @@ import pytest
 import zarr
 from distributed import Client, LocalCluster
 from PIL import Image
-from zarr.core.group import AsyncGroup
 
 from plas.config import PropagationConfig
 from plas.labels.labelset import LabelSet
@@ -369,14 +368,14 @@ def test_the_index_names_the_key_of_complete_masks_only(tmp_path, monkeypatch):
     store.write("reef", image_id(1), mask, agreement, {"cache_key": "key-1"})
     assert store.index(survey="reef")["cache_key"].tolist() == ["key-1"]
 
-    create_array = AsyncGroup.create_array
+    create_array = zarr.AsyncGroup.create_array
 
     async def dies_replacing(self, *args, overwrite=False, **kwargs):
         if overwrite:
             raise OSError("disk gone")
         return await create_array(self, *args, overwrite=overwrite, **kwargs)
 
-    monkeypatch.setattr(AsyncGroup, "create_array", dies_replacing)
+    monkeypatch.setattr(zarr.AsyncGroup, "create_array", dies_replacing)
     with pytest.raises(OSError, match="disk gone"):
         MaskStore(tmp_path).write("reef", image_id(1), mask, agreement, {"cache_key": "key-1"})
     monkeypatch.undo()
@@ -411,7 +410,7 @@ def test_deferred_index_rows_leave_together_even_when_the_block_fails(tmp_path, 
         assert list(during["image_id"]) == [image_id(9)]  # the deferred rows are not out yet
         assert during["cache_key"].isna().all()  # and the rewritten mask's old key is gone
         assert len(index_files(tmp_path)) == 2  # the rewrite's invalidation, nothing deferred
-        monkeypatch.setattr(AsyncGroup, "create_array", dies)
+        monkeypatch.setattr(zarr.AsyncGroup, "create_array", dies)
         store.write("reef", image_id(3), mask, agreement, {"cache_key": "key-3"})
     monkeypatch.undo()
 
@@ -435,14 +434,14 @@ def test_a_block_of_writes_keeps_every_mask_but_the_one_that_failed(tmp_path, mo
     old, _ = random_mask(3, (20, 30))
     store.write("reef", image_id(1), old, None, {"cache_key": "old"})
     masks = {seed: random_mask(seed, (20, 30))[0] for seed in (1, 2, 3, 4)}
-    create_array = AsyncGroup.create_array
+    create_array = zarr.AsyncGroup.create_array
 
     async def dies_for_image_3(self, name, *args, **kwargs):
         if name.endswith(image_id(3)):
             raise OSError("disk gone")
         return await create_array(self, name, *args, **kwargs)
 
-    monkeypatch.setattr(AsyncGroup, "create_array", dies_for_image_3)
+    monkeypatch.setattr(zarr.AsyncGroup, "create_array", dies_for_image_3)
     block = [MaskToWrite(image_id(s), m, m, {"cache_key": f"key-{s}"}) for s, m in masks.items()]
     files_before = len(index_files(tmp_path))
     with pytest.raises(OSError, match="disk gone"):

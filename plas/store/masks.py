@@ -61,7 +61,6 @@ import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 import zarr
 import zarr.api.asynchronous
-from zarr.core.group import AsyncGroup
 from zarr.core.sync import sync
 from zarr.errors import ContainsArrayError, ContainsGroupError
 
@@ -158,7 +157,7 @@ class MaskStore:
             self.index_uri = f"{text}/{CATALOG_DIR}/mask_index"
         self.root_uri = text
         self._group: zarr.Group | None = None
-        self._async_group: AsyncGroup | None = None
+        self._async_group: zarr.AsyncGroup | None = None
         # Survey groups this instance has already made sure of (a write need not reopen them).
         self._surveys_ready: set[tuple[str, str, str]] = set()
         # Index rows of completed writes inside deferred_index(), by (kind, survey).
@@ -185,8 +184,10 @@ class MaskStore:
         return self._group
 
     @property
-    def async_group(self) -> AsyncGroup:
-        """The root group for zarr's asynchronous calls, which :meth:`write_many` gathers."""
+    def async_group(self) -> zarr.AsyncGroup:
+        """The root group for zarr's asynchronous calls, which :meth:`write_many` gathers. They
+        run on zarr's own event loop (``zarr.core.sync.sync``), where its stores keep their
+        connections (an object store's session belongs to one loop)."""
         if self._async_group is None:
             self._async_group = sync(
                 zarr.api.asynchronous.open_group(self.zarr_uri, mode="a", use_consolidated=False)
