@@ -105,18 +105,12 @@ def evaluate_segmenter(params: EvaluateParams) -> SegmenterEvaluation:
 
 
 def _score_key(context: Any, parameters: dict[str, Any]) -> str:
-    """What the score depends on: the key of every stored propagated mask and every
-    ground-truth write, both from the mask index, so an unchanged rerun reads no mask (1,000
-    images: four store reads each) and the flow builds no per-point job list for the key."""
-    from plas.store.masks import MaskStore
+    """:func:`plas.stage_one.stored_masks_key`, on a worker: it reads the whole mask index."""
+    from plas.stage_one import stored_masks_key
 
     catalog, survey = parameters["catalog"], parameters["survey"]
-    store = MaskStore(catalog.storage.root)
-    truth = store.index(kind="ground_truth", survey=survey)
-    writes = sorted(zip(truth["image_id"], truth["written_at"].astype(str), strict=True))
-    propagated = store.index(kind="propagated", survey=survey)
-    keys = sorted(zip(propagated["image_id"], propagated["cache_key"].astype(str), strict=True))
-    return cache_key("score-propagation", survey, keys, writes)
+    (key,) = runtime.run_on_cluster(stored_masks_key, [(catalog.storage.root, survey)])
+    return key
 
 
 @task(
@@ -130,13 +124,12 @@ def score_propagation_task(catalog: Catalog, survey: str) -> ScoreSummary | None
     None when the survey has no dense masks. The masks are read on the workers, a share each."""
     from plas.metrics import evaluation_from_confusion
     from plas.stage_one import stored_mask_confusion
-    from plas.store.parquet import read_images, read_labelset
+    from plas.store.parquet import read_labelset
 
     root = catalog.storage.root
     names = read_labelset(root, survey).names
-    ids = list(read_images(root, survey)["image_id"])
     slots = runtime.worker_slots()
-    shares = [(root, survey, ids[start::slots], len(names)) for start in range(slots)]
+    shares = [(root, survey, len(names), share, slots) for share in range(slots)]
     parts = runtime.run_on_cluster(stored_mask_confusion, shares)
     images = sum(count for _, count in parts)
     if images == 0:

@@ -156,14 +156,32 @@ def survey_jobs(catalog: Catalog, survey: str) -> list[ImageJob]:
 
 
 def stored_mask_confusion(
-    root: str, survey: str, image_ids: Sequence[str], num_classes: int
+    root: str, survey: str, num_classes: int, share: int = 0, shares: int = 1
 ) -> tuple[np.ndarray, int]:
-    """Stage One's accuracy on ``image_ids``: the confusion matrix of their stored propagated
-    masks against their dense ground truth, pooled, and how many of them had both."""
+    """Stage One's accuracy on one share of the survey's images (every ``shares``-th from the
+    ``share``-th, so each caller reads only the images table, not a list of ids that grows
+    with the survey): the confusion matrix of their stored propagated masks against their
+    dense ground truth, pooled, and how many of them had both."""
     from plas.metrics import pooled_confusion
     from plas.store.masks import MaskStore
+    from plas.store.parquet import read_images
 
+    image_ids = list(read_images(root, survey)["image_id"])[share::shares]
     return pooled_confusion(MaskStore(root).scored_pairs(survey, image_ids), num_classes)
+
+
+def stored_masks_key(root: str, survey: str) -> str:
+    """What a survey's Stage One score depends on: the key of every stored propagated mask and
+    every ground-truth write, both from the mask index, so an unchanged rerun reads no mask
+    (1,000 images: four store reads each) and builds no per-point job list for the key."""
+    from plas.store.masks import MaskStore
+
+    store = MaskStore(root)
+    truth = store.index(kind="ground_truth", survey=survey)
+    writes = sorted(zip(truth["image_id"], truth["written_at"].astype(str), strict=True))
+    propagated = store.index(kind="propagated", survey=survey)
+    keys = sorted(zip(propagated["image_id"], propagated["cache_key"].astype(str), strict=True))
+    return cache_key("score-propagation", survey, keys, writes)
 
 
 CLASSIFIER_KEY, AUTO_SETTINGS_KEY = "survey-classifier", "auto-settings"

@@ -302,10 +302,9 @@ def count_catalog_loads(monkeypatch: pytest.MonkeyPatch) -> list[str]:
 def test_a_run_reads_no_table_that_grows_with_the_survey_in_the_flow_process(
     tmp_path, suim_dir, prefect_api, scheduler, monkeypatch
 ):
-    """The survey's points table (every point, with its codes and annotators) is read on the
-    workers only: the jobs, the choice and the report's overlays all need it, and any of them
-    reading it here grew the flow's memory with the survey (the overlays by 29 MB at 2,000
-    images)."""
+    """The survey's points and images tables are read on the workers only: the jobs, the
+    choice, the report's overlays and the score all need them, and any of them reading one
+    here grew the flow's memory with the survey (the overlays by 29 MB at 2,000 images)."""
     from plas_flows.params import ReprocessParams
     from plas_flows.reprocess import reprocess_archive
 
@@ -321,8 +320,8 @@ def test_a_run_reads_no_table_that_grows_with_the_survey_in_the_flow_process(
     result = reprocess_archive(ReprocessParams(catalog=str(catalog), train=False))
     assert result.propagation[SURVEY].computed == 2
     assert len(list(Path(load_catalog(catalog).storage.root, "reports", SURVEY).glob("*.png"))) == 2
-    assert "images" in tables  # the spy sees this process's reads
-    assert "points" not in tables
+    assert "labelsets" in tables  # the spy sees this process's reads
+    assert "points" not in tables and "images" not in tables
 
 
 def test_each_flow_run_reads_the_catalog_once(
