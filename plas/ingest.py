@@ -521,18 +521,18 @@ class _MaskWriter:
             ],
             kind=self.kind,
         )
-        return [
-            mask
-            if isinstance(mask, Rejection)
-            else _StoredMask(
-                target,
-                item.uri,
+        results: list[_StoredMask | Rejection] = []
+        for target, item, mask in checked:
+            if isinstance(mask, Rejection):
+                results.append(mask)
+                continue
+            drawn = (
                 None
                 if self.sample is None
-                else sample_points(mask, self.sample.n, self.sample.seed),
+                else sample_points(mask, self.sample.n, self.sample.seed)
             )
-            for target, item, mask in checked
-        ]
+            results.append(_StoredMask(target, item.uri, drawn))
+        return results
 
     def _checked_mask(self, target: _Target, item: Member) -> np.ndarray | Rejection:
         """The mask file decoded, or why it cannot be the target image's mask."""
