@@ -392,8 +392,9 @@ def ingest_survey(
 
     Dense masks are decoded and stored in ``parts`` calls at a time through ``map_calls``
     (``map_calls(function, [args, ...])`` -> results, e.g. on a cluster's workers; default: one
-    after another here): storing is most of an ingest with masks (about 25 ms a mask, on
-    Zarr's Python side) and runs on as many processes as it is given."""
+    after another here): storing is most of an ingest with masks (5-6 ms of CPU a mask, in
+    blocks of ``MASKS_PER_CALL``, most of it in Zarr) and runs on as many processes as it is
+    given."""
     started = time.perf_counter()
     survey = catalog.survey(survey_id)
     root = catalog.storage.root
