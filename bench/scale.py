@@ -118,7 +118,7 @@ def cpu_seconds() -> dict[str, float]:
             command = " ".join(child.cmdline())
             role = (
                 "server" if "uvicorn" in command
-                else "workers" if "spawn_main" in command
+                else "workers" if is_dask_worker(child)
                 else "flow" if "plas_flows.cluster_process" in command
                 else ""
             )  # fmt: skip
@@ -129,6 +129,12 @@ def cpu_seconds() -> dict[str, float]:
     return totals
 
 
+def is_dask_worker(process) -> bool:
+    """A worker the cluster's nannies spawned: the bench's own helper process is spawned the
+    same way, but by this process."""
+    return "spawn_main" in " ".join(process.cmdline()) and process.ppid() != os.getpid()
+
+
 def worker_rss_mb() -> float:
     """The largest resident memory of the Dask workers now (growth across runs means a leak)."""
     import psutil
@@ -136,7 +142,7 @@ def worker_rss_mb() -> float:
     sizes = [
         child.memory_info().rss / 2**20
         for child in psutil.Process().children(recursive=True)
-        if "spawn_main" in " ".join(child.cmdline())
+        if is_dask_worker(child)
     ]
     return max(sizes, default=float("nan"))
 
