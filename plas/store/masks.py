@@ -233,7 +233,11 @@ class MaskStore:
         rows, failure = [], None
         for (image_id, location, bands, meta), outcome in zip(prepared, outcomes, strict=True):
             if isinstance(outcome, ContainsArrayError | ContainsGroupError):
-                outcome = self._rewrite(kind, survey, image_id, location, bands, meta)
+                try:
+                    self._rewrite(kind, survey, image_id, location, bands, meta)
+                    outcome = None
+                except Exception as error:  # raised once the others are done, as theirs are
+                    outcome = error
             if isinstance(outcome, BaseException):
                 failure = failure or outcome
                 continue
@@ -281,19 +285,15 @@ class MaskStore:
 
     def _rewrite(
         self, kind: str, survey: str, image_id: str, location: str, bands: np.ndarray, meta: dict
-    ) -> None | BaseException:
+    ) -> None:
         """Replace what is stored at ``location``: until the new mask completes, the index must
         not name the old mask's key, or a run after a crash here would skip an incomplete
-        image. Returns the failure rather than raising it, as the batch's own creations do."""
-        try:
-            if self.group[location].attrs.get("complete") is True:
-                stamp = dt.datetime.fromisoformat(meta["written_at"])
-                invalid = self._index_row(image_id, location, {**meta, "cache_key": None}, stamp)
-                self._write_index_rows(kind, survey, invalid)
-            sync(self._create_complete(location, bands, meta, overwrite=True))
-        except Exception as error:  # handed back to write_many, which raises it
-            return error
-        return None
+        image."""
+        if self.group[location].attrs.get("complete") is True:
+            stamp = dt.datetime.fromisoformat(meta["written_at"])
+            invalid = self._index_row(image_id, location, {**meta, "cache_key": None}, stamp)
+            self._write_index_rows(kind, survey, invalid)
+        sync(self._create_complete(location, bands, meta, overwrite=True))
 
     @contextlib.contextmanager
     def deferred_index(self) -> Iterator[MaskStore]:
