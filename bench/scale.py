@@ -24,6 +24,8 @@ own content hash (the pipeline's image id) and its own mask.
 from __future__ import annotations
 
 import argparse
+import ctypes
+import gc
 import multiprocessing
 import os
 import shutil
@@ -148,7 +150,11 @@ def worker_rss_mb() -> float:
 
 
 def reset_peak_rss() -> None:
-    """Linux: start this process's peak RSS (VmHWM) again from its current RSS."""
+    """Linux: start this process's peak RSS (VmHWM) again from its current RSS, once glibc has
+    handed back what earlier runs freed (about 0.5 MB a run that it keeps otherwise, whatever
+    the survey's size), so that the peak is this run's."""
+    gc.collect()
+    ctypes.CDLL(None).malloc_trim(0)
     Path("/proc/self/clear_refs").write_text("5")
 
 

@@ -1,25 +1,26 @@
 """`propagate_survey`: dense masks for every image of a survey, on Dask, cached per image.
 
 The cache is the mask store itself: every mask is stored under its key (image content hash,
-points, propagation config, code version), and the flow first reads the mask index once to find
-the images whose mask is missing or was computed for another key. Only those are sharded. Each
-shard is one Prefect task, which hands its images to Dask in parts of ``compute.batch_size``
-(one Dask task each, shared out among the workers); a survey has at most ``SHARDS_PER_SLOT``
-shards per worker thread, so Prefect's cost per run does not grow with the survey. An unchanged
-rerun runs no task at all, an interrupted run resumes image by image, and a grown archive
-computes only its new images. A worker checks each image's key again before computing it, for
-runs that overlap.
+points, propagation config, code version). The survey's jobs are made on a worker and stay on
+the cluster for the run (a Dask future); a worker reads the mask index once to find the images
+whose mask is missing or was computed for another key, and the flow gets back only counts, keys
+and ranges of job positions (:class:`~plas.stage_one.SurveyPlan`), so its memory does not grow
+with the survey. Only the pending positions are sharded. Each shard is one Prefect task, which
+hands its positions to Dask in parts of ``compute.batch_size`` (one Dask task each, shared out
+among the workers, each given the jobs beside it); a survey has at most ``SHARDS_PER_SLOT``
+shards per worker thread, so Prefect's cost per run does not grow with the survey either. An
+unchanged rerun runs no task at all, an interrupted run resumes image by image, and a grown
+archive computes only its new images. A worker checks each image's key again before computing
+it, for runs that overlap.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections import Counter
 from typing import Any
 
-import numpy as np
-from distributed import wait
+from distributed import Future, wait
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import (
     create_progress_artifact,
@@ -36,17 +37,13 @@ from plas.config import PropagationConfig
 from plas.engine.auto import DENSITY_EXPONENT, AutoChoice
 from plas.engine.survey import SurveyClassifier
 from plas.stage_one import (
-    AUTO_SETTINGS_KEY,
-    CLASSIFIER_KEY,
-    ImageJob,
-    ImageOutcome,
-    fit_jobs_classifier,
+    OutcomeTally,
+    SurveyPlan,
     mask_attributes,
+    plan_survey,
     quarantine_outcomes,
     record_estimate,
     survey_jobs,
-    survey_points_key,
-    unstored_jobs,
 )
 from plas.store import parquet
 from plas.store.masks import MaskStore
@@ -57,6 +54,7 @@ from plas_flows.worker import (
     EncoderPlugin,
     Shard,
     choose_survey_settings,
+    fit_survey_classifier,
     plugin_name,
     propagate_shard,
 )
@@ -95,25 +93,31 @@ class PropagationSummary(BaseModel):
     retry_jitter_factor=0.5,
 )
 def propagate_shard_task(
-    shard: Shard, index: int, part_size: int, resources: dict[str, float] | None
-) -> list[ImageOutcome]:
-    """Run one shard on the Dask cluster, ``part_size`` images per Dask task, and wait for its
-    small list of outcomes. Every part has finished or failed before this returns or raises, so
-    no part of this attempt still writes when a retry starts (one writer per image)."""
+    shard: Shard,
+    index: int,
+    part_size: int,
+    resources: dict[str, float] | None,
+    jobs: Future,
+) -> OutcomeTally:
+    """Run one shard on the Dask cluster, ``part_size`` images per Dask task, each given the
+    survey's ``jobs`` (held on the cluster), and wait for their tallies. Every part has finished
+    or failed before this returns or raises, so no part of this attempt still writes when a
+    retry starts (one writer per image)."""
     client = runtime.active_client()
     if client is None:
         raise RuntimeError("propagate_shard_task needs plas_flows.runtime.dask_client() to be open")
     # Dask reschedules a part itself if its worker dies; the retry here covers the rest, and
     # skips the images that the failed attempt stored.
+    parts = shard.parts(part_size)
     futures = client.map(
-        propagate_shard, shard.parts(part_size), resources=resources, pure=False, retries=1
+        propagate_shard, parts, [jobs] * len(parts), resources=resources, pure=False, retries=1
     )
     wait(futures)
-    return [outcome for part in client.gather(futures) for outcome in part]
+    return sum(client.gather(futures), OutcomeTally())
 
 
 def _classifier_cache_key(context: Any, parameters: dict[str, Any]) -> str:
-    return survey_points_key(CLASSIFIER_KEY, parameters["jobs"])
+    return parameters["survey_key"]
 
 
 @task(
@@ -124,16 +128,18 @@ def _classifier_cache_key(context: Any, parameters: dict[str, Any]) -> str:
     retry_condition_fn=is_transient,
 )
 def fit_survey_classifier_task(
-    jobs: list[ImageJob], config: PropagationConfig, num_classes: int
+    survey_key: str, jobs: Future, config: PropagationConfig, num_classes: int, device: str
 ) -> SurveyClassifier:
-    """Fit the 'survey' rule's classifier once per survey (cached by every image and point)."""
-    from plas.engine.features import build_encoder
-
-    return fit_jobs_classifier(jobs, config, num_classes, encoder=build_encoder(config.engine))
+    """Fit the 'survey' rule's classifier once per survey, on a worker; cached under
+    ``survey_key`` (:attr:`SurveyPlan.classifier_key`: every image and point)."""
+    (classifier,) = runtime.run_on_cluster(
+        fit_survey_classifier, [(jobs, config, num_classes, device)]
+    )
+    return classifier
 
 
 def _settings_cache_key(context: Any, parameters: dict[str, Any]) -> str:
-    return survey_points_key(AUTO_SETTINGS_KEY, parameters["jobs"])
+    return parameters["survey_key"]
 
 
 @task(
@@ -144,10 +150,11 @@ def _settings_cache_key(context: Any, parameters: dict[str, Any]) -> str:
     retry_condition_fn=is_transient,
 )
 def choose_survey_settings_task(
-    jobs: list[ImageJob], config: PropagationConfig, num_classes: int, device: str
+    survey_key: str, jobs: Future, config: PropagationConfig, num_classes: int, device: str
 ) -> AutoChoice:
     """``unlabelled_rule: auto``: the survey's setting from held-out points of its own, once per
-    survey (cached by every image and point, as the classifier step is), on a worker."""
+    survey, on a worker; cached under ``survey_key`` (:attr:`SurveyPlan.settings_key`: every
+    image and point, as the classifier step is)."""
     (choice,) = runtime.run_on_cluster(
         choose_survey_settings, [(jobs, config, num_classes, device)]
     )
@@ -164,13 +171,14 @@ def shard_size(images: int, part_size: int, slots: int) -> int:
 def make_shards(
     catalog: Catalog,
     survey: str,
-    jobs: list[ImageJob],
+    positions: tuple[range, ...],
     batch_size: int,
     overwrite: bool = False,
     survey_classifier: SurveyClassifier | None = None,
     auto: AutoChoice | None = None,
 ) -> list[Shard]:
-    """Shards of ``batch_size`` jobs; with ``auto``, under the configuration the survey chose."""
+    """Shards of ``batch_size`` job positions; with ``auto``, under the configuration the survey
+    chose."""
     root = catalog.storage.root
     labelset = parquet.read_labelset(root, survey)
     config = catalog.propagation_for(survey, labelset)
@@ -181,7 +189,7 @@ def make_shards(
         survey=survey,
         store_root=root,
         config=config,
-        jobs=tuple(jobs),
+        positions=positions,
         mask_attrs=attrs,
         plugin_name=plugin_name(config.engine),
         overwrite=overwrite,
@@ -209,34 +217,37 @@ def propagate(catalog: Catalog, params: PropagateParams) -> PropagationSummary:
     root = catalog.storage.root
     labelset = parquet.read_labelset(root, params.survey)
     config = catalog.propagation_for(params.survey, labelset)
-    outcomes: list[ImageOutcome] = []
+    tally = OutcomeTally()
     failures: list[str] = []
+    device = catalog.compute.device
     with runtime.dask_client(
         catalog.compute.scheduler_address, catalog.compute.n_workers
     ) as client:
-        # On a worker: reading the points table (every point of the survey, with its codes and
-        # annotators) kept the flow 26 MB larger at 1,000 images; the jobs themselves are small.
-        (jobs,) = runtime.run_on_cluster(survey_jobs, [(catalog, params.survey)])
+        # The jobs stay on the cluster: in the flow, the survey's points kept it 26 MB larger
+        # at 1,000 images as a table and 3.4 MB as jobs.
+        jobs = client.submit(survey_jobs, catalog, params.survey, pure=False)
+        (plan,) = runtime.run_on_cluster(
+            plan_survey, [(root, params.survey, jobs, params.refresh_cache)]
+        )
         choice = None
         if config.engine.unlabelled_rule == "auto":
             choose = choose_survey_settings_task.with_options(
                 result_storage=runtime.result_storage(root), refresh_cache=params.refresh_cache
             )
-            choice = choose(jobs, config, len(labelset), catalog.compute.device)
+            choice = choose(plan.settings_key, jobs, config, len(labelset), device)
             config = choice.chosen.apply(config)
-            record_estimate(root, params.survey, choice, survey_points_key(AUTO_SETTINGS_KEY, jobs))
+            record_estimate(root, params.survey, choice, plan.settings_key)
             _publish_choice(params.survey, choice)
         classifier = None
         if config.engine.unlabelled_rule == "survey":
             fit = fit_survey_classifier_task.with_options(
                 result_storage=runtime.result_storage(root), refresh_cache=params.refresh_cache
             )
-            classifier = fit(jobs, config, len(labelset))
+            classifier = fit(plan.classifier_key, jobs, config, len(labelset), device)
         MaskStore(root).prepare(params.survey, labelset)
-        pending = jobs if params.refresh_cache else unstored_jobs(root, params.survey, jobs)
-        size = shard_size(len(pending), part_size, runtime.worker_slots())
+        size = shard_size(plan.pending_images, part_size, runtime.worker_slots())
         shards = make_shards(
-            catalog, params.survey, pending, size, overwrite=params.refresh_cache,
+            catalog, params.survey, plan.pending, size, overwrite=params.refresh_cache,
             survey_classifier=classifier, auto=choice,
         )  # fmt: skip
         progress = create_progress_artifact(
@@ -247,7 +258,7 @@ def propagate(catalog: Catalog, params: PropagateParams) -> PropagationSummary:
         register_encoder_plugin(client, shards, catalog.compute.device)
         resources = runtime.gpu_resources(client)
         futures = [
-            propagate_shard_task.submit(shard, index, part_size, resources)
+            propagate_shard_task.submit(shard, index, part_size, resources, jobs)
             for index, shard in enumerate(shards)
         ]
         for done, future in enumerate(as_completed(futures), start=1):
@@ -255,13 +266,13 @@ def propagate(catalog: Catalog, params: PropagateParams) -> PropagationSummary:
             if isinstance(result, BaseException):  # retries exhausted; the other shards go on
                 failures.append(f"{future.task_run_id}: {result!r}")
             else:
-                outcomes.extend(result)
+                tally += result
             update_progress_artifact(progress, 100.0 * done / len(shards))
         # On a worker: reading one index file per written mask grew the flow's memory with the
         # survey (+46 MB for 1,000 files, measured in-process).
         runtime.run_on_cluster(MaskStore.compact_index, [(MaskStore(catalog.storage.root),)])
-    quarantine_outcomes(catalog.storage.root, params.survey, outcomes)
-    summary = _summarise(params.survey, jobs, shards, outcomes, started, choice)
+    quarantine_outcomes(catalog.storage.root, params.survey, tally.quarantined)
+    summary = _summarise(params.survey, plan, shards, tally, started, choice)
     _publish_table(summary)
     logger.info("propagation of %s: %s", params.survey, summary.model_dump())
     if failures:
@@ -284,21 +295,27 @@ def register_encoder_plugin(client: Any, shards: list[Shard], device: str) -> No
     client.register_plugin(EncoderPlugin(shards[0].config.engine, threads, device), name=name)
 
 
-def _summarise(survey, jobs, shards, outcomes, started, choice) -> PropagationSummary:
+def _summarise(
+    survey: str,
+    plan: SurveyPlan,
+    shards: list[Shard],
+    tally: OutcomeTally,
+    started: float,
+    choice: AutoChoice | None,
+) -> PropagationSummary:
     """Images not sent to any shard were already stored under their key."""
-    counts = Counter(o.status for o in outcomes)
-    computed = [o.seconds for o in outcomes if o.status == "computed"]
+    computed = tally.count("computed")
     return PropagationSummary(
         survey=survey,
-        images=len(jobs),
-        points=int(sum(len(j.points) for j in jobs)),
+        images=plan.images,
+        points=plan.points,
         shards=len(shards),
-        computed=counts["computed"],
-        already_stored=len(jobs) - len(outcomes) + counts["already_stored"],
-        quarantined=counts["quarantined"],
-        no_points=counts["no_points"],
+        computed=computed,
+        already_stored=plan.images - tally.images + tally.count("already_stored"),
+        quarantined=tally.count("quarantined"),
+        no_points=tally.count("no_points"),
         seconds=time.perf_counter() - started,
-        engine_seconds_per_image=float(np.mean(computed)) if computed else 0.0,
+        engine_seconds_per_image=tally.computed_seconds / computed if computed else 0.0,
         auto=None if choice is None else choice.to_json(),
     )
 

@@ -1,7 +1,8 @@
 """What runs on a Dask worker: one shard of image jobs through :mod:`plas.stage_one`.
 
-The flow only ships small records (URIs, points, keys) and gets small records back; image
-pixels and masks never pass through the flow process. Each worker builds the encoder once
+The survey's jobs (every image's URI, points and key) stay on the cluster, made there once per
+run; the flow ships shards of job positions and gets tallies back, so neither image pixels nor
+per-image records pass through the flow process. Each worker builds the encoder once
 (:class:`EncoderPlugin`) and reuses it for every shard it runs.
 """
 
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -20,21 +22,24 @@ from plas.engine.auto import AutoChoice
 from plas.engine.survey import SurveyClassifier
 from plas.stage_one import (
     ImageJob,
-    ImageOutcome,
+    OutcomeTally,
     SurveyStore,
     choose_jobs_settings,
+    fit_jobs_classifier,
     propagate_jobs,
+    split_ranges,
 )
 
 
 @dataclass(frozen=True)
 class Shard:
-    """A batch of images that one Dask task propagates and writes."""
+    """A batch of images that one Dask task propagates and writes: ranges of positions in the
+    survey's job list, which the task gets beside it."""
 
     survey: str
     store_root: str
     config: PropagationConfig
-    jobs: tuple[ImageJob, ...]
+    positions: tuple[range, ...]
     mask_attrs: dict[str, Any] = field(default_factory=dict)
     plugin_name: str = ""
     overwrite: bool = False  # recompute images even where the store has them under their key
@@ -42,10 +47,10 @@ class Shard:
 
     def parts(self, size: int) -> list[Shard]:
         """This shard as shards of at most ``size`` jobs, one Dask task each."""
-        return [
-            replace(self, jobs=self.jobs[start : start + size])
-            for start in range(0, len(self.jobs), size)
-        ]
+        return [replace(self, positions=part) for part in split_ranges(self.positions, size)]
+
+    def jobs(self, survey_jobs: Sequence[ImageJob]) -> list[ImageJob]:
+        return [survey_jobs[position] for span in self.positions for position in span]
 
 
 def plugin_name(engine: EngineConfig) -> str:
@@ -108,17 +113,18 @@ def _plugin(shard: Shard) -> EncoderPlugin:
     return plugin
 
 
-def propagate_shard(shard: Shard) -> list[ImageOutcome]:
+def propagate_shard(shard: Shard, survey_jobs: Sequence[ImageJob]) -> OutcomeTally:
     """Propagate the shard's images that are not already stored under their key (resume after
     an interruption); unreadable or refused images come back quarantined, not raised."""
     plugin = _plugin(shard)
     plugin.claim_threads()
     sink = SurveyStore(shard.store_root, shard.survey, shard.mask_attrs, shard.overwrite)
     with sink.deferred_index():
-        return propagate_jobs(
-            shard.jobs, shard.config, sink, encoder=plugin.encoder, device=plugin.device,
-            survey_classifier=shard.survey_classifier,
+        outcomes = propagate_jobs(
+            shard.jobs(survey_jobs), shard.config, sink, encoder=plugin.encoder,
+            device=plugin.device, survey_classifier=shard.survey_classifier,
         )  # fmt: skip
+    return OutcomeTally.of(outcomes)
 
 
 def choose_survey_settings(
@@ -126,9 +132,26 @@ def choose_survey_settings(
 ) -> AutoChoice:
     """``unlabelled_rule: auto`` for one survey, on a worker (or in-process without a cluster),
     with the encoder and threads a shard would get there."""
-    plugin = EncoderPlugin(config.engine, device=device)
-    plugin.setup(None)
-    plugin.claim_threads()
+    plugin = _survey_plugin(config, device)
     return choose_jobs_settings(
         jobs, config, num_classes, encoder=plugin.encoder, device=plugin.device
     )
+
+
+def fit_survey_classifier(
+    jobs: list[ImageJob], config: PropagationConfig, num_classes: int, device: str = "auto"
+) -> SurveyClassifier:
+    """The ``survey`` rule's classifier for one survey, on a worker, as
+    :func:`choose_survey_settings` runs there."""
+    plugin = _survey_plugin(config, device)
+    return fit_jobs_classifier(
+        jobs, config, num_classes, encoder=plugin.encoder, device=plugin.device
+    )
+
+
+def _survey_plugin(config: PropagationConfig, device: str) -> EncoderPlugin:
+    """An encoder of its own for a once-per-survey step, with a shard's threads."""
+    plugin = EncoderPlugin(config.engine, device=device)
+    plugin.setup(None)
+    plugin.claim_threads()
+    return plugin

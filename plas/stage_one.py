@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -61,6 +62,41 @@ class ImageOutcome:
 
     def rejection(self) -> Rejection:
         return Rejection(source=self.uri, item=self.name, row=None, reason=self.reason)
+
+
+@dataclass(frozen=True)
+class OutcomeTally:
+    """Many images' outcomes in a size that does not grow with them: how many of each status,
+    the computed images' engine seconds, and the quarantined outcomes themselves (bad input is
+    rare, and the quarantine table names each one)."""
+
+    counts: tuple[tuple[ImageStatus, int], ...] = ()
+    computed_seconds: float = 0.0
+    quarantined: tuple[ImageOutcome, ...] = ()
+
+    @classmethod
+    def of(cls, outcomes: Sequence[ImageOutcome]) -> OutcomeTally:
+        counts = Counter(outcome.status for outcome in outcomes)
+        return cls(
+            counts=tuple(sorted(counts.items())),
+            computed_seconds=sum(o.seconds for o in outcomes if o.status == "computed"),
+            quarantined=tuple(o for o in outcomes if o.status == "quarantined"),
+        )
+
+    def __add__(self, other: OutcomeTally) -> OutcomeTally:
+        counts = Counter(dict(self.counts)) + Counter(dict(other.counts))
+        return OutcomeTally(
+            counts=tuple(sorted(counts.items())),
+            computed_seconds=self.computed_seconds + other.computed_seconds,
+            quarantined=self.quarantined + other.quarantined,
+        )
+
+    def count(self, status: ImageStatus) -> int:
+        return dict(self.counts).get(status, 0)
+
+    @property
+    def images(self) -> int:
+        return sum(count for _, count in self.counts)
 
 
 class MaskSink(Protocol):
@@ -310,15 +346,73 @@ class SurveyStore:
         return self._store.deferred_index()
 
 
-def unstored_jobs(root: str, survey: str, jobs: Sequence[ImageJob]) -> list[ImageJob]:
-    """The jobs whose mask the store does not hold under the job's key, found with one read of
-    the mask index (not one store lookup per image, which a rerun of a large survey would pay
-    for every image)."""
+@dataclass(frozen=True)
+class SurveyPlan:
+    """What orchestrating a survey needs to know of its jobs, so that the jobs themselves (every
+    image's points: about 3.4 MB per 1,000 images) can stay on a worker: the counts, the two
+    per-survey keys, and where in the job list the images still to compute are, as ranges."""
+
+    images: int
+    points: int
+    classifier_key: str
+    settings_key: str
+    pending: tuple[range, ...]
+
+    @property
+    def pending_images(self) -> int:
+        return sum(len(span) for span in self.pending)
+
+
+def plan_survey(root: str, survey: str, jobs: Sequence[ImageJob], overwrite: bool) -> SurveyPlan:
+    """The :class:`SurveyPlan` of a survey's jobs. Pending are the jobs whose mask the store does
+    not hold under the job's key (all of them with ``overwrite``), found with one read of the
+    mask index, not one store lookup per image, which a rerun of a large survey would pay for
+    every image."""
     from plas.store.masks import MaskStore
 
-    index = MaskStore(root).index(kind="propagated", survey=survey)
-    stored = dict(zip(index["image_id"], index["cache_key"]))
-    return [job for job in jobs if stored.get(job.image_id) != job.key]
+    if overwrite:
+        pending = [True] * len(jobs)
+    else:
+        index = MaskStore(root).index(kind="propagated", survey=survey)
+        stored = dict(zip(index["image_id"], index["cache_key"], strict=True))
+        pending = [stored.get(job.image_id) != job.key for job in jobs]
+    return SurveyPlan(
+        images=len(jobs),
+        points=sum(len(job.points) for job in jobs),
+        classifier_key=survey_points_key(CLASSIFIER_KEY, jobs),
+        settings_key=survey_points_key(AUTO_SETTINGS_KEY, jobs),
+        pending=_runs(pending),
+    )
+
+
+def _runs(flags: Sequence[bool]) -> tuple[range, ...]:
+    """The positions of the true flags as maximal ranges: a fresh or grown survey is one or two."""
+    runs, start = [], None
+    for position, flag in enumerate([*flags, False]):
+        if flag and start is None:
+            start = position
+        elif not flag and start is not None:
+            runs.append(range(start, position))
+            start = None
+    return tuple(runs)
+
+
+def split_ranges(spans: Sequence[range], size: int) -> list[tuple[range, ...]]:
+    """``spans`` cut into consecutive groups of at most ``size`` positions each."""
+    groups: list[tuple[range, ...]] = []
+    group: list[range] = []
+    room = size
+    for span in spans:
+        while len(span):
+            group.append(span[:room])
+            room -= len(group[-1])
+            span = span[len(group[-1]) :]
+            if room == 0:
+                groups.append(tuple(group))
+                group, room = [], size
+    if group:
+        groups.append(tuple(group))
+    return groups
 
 
 @dataclass(frozen=True)

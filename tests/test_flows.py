@@ -97,25 +97,42 @@ def test_second_run_is_all_cache_hits_and_growth_recomputes_only_new(
     assert_one_intact_mask_per_image(catalog)
 
 
-def test_the_flow_process_keeps_no_part_of_a_finished_propagation(
-    tmp_path, suim_dir, prefect_api, scheduler
-):
-    """Nothing of a finished propagation stays in the flow process: Dask's message logs once
-    kept every part sent (its Shard with the jobs and their points) until 1,000 batches had
-    passed, while the scheduler ran here, so its memory grew with the survey."""
+def test_the_flow_process_never_holds_the_surveys_jobs(tmp_path, suim_dir, prefect_api, scheduler):
+    """The survey's jobs (every image's points) stay on the cluster: the flow process holds no
+    job while the propagation runs, and no part of it (Shard or job) once it is done. Dask's
+    message logs once kept every part sent until 1,000 batches had passed, and the flow held
+    every job for the whole run, so its memory grew with the survey."""
     catalog = write_catalog(tmp_path, suim_dir, n_images=4)
     ingest(catalog)
-    assert propagate_survey(PropagateParams(catalog=str(catalog), survey=SURVEY)).computed == 4
 
-    def held() -> int:
+    def held(types: tuple[type, ...]) -> int:
         gc.collect()
         # type(), not isinstance(): that asks every object for its __class__, and one of
         # torch's deprecated objects warns when asked.
-        return sum(type(o) in (Shard, ImageJob) for o in gc.get_objects())
+        return sum(type(o) in types for o in gc.get_objects())
+
+    seen_during_run: list[int] = []
+    running = threading.Event()
+    running.set()
+
+    def sample() -> None:
+        while running.is_set():
+            seen_during_run.append(held((ImageJob,)))
+            time.sleep(0.05)
+
+    sampler = threading.Thread(target=sample)
+    sampler.start()
+    try:
+        summary = propagate_survey(PropagateParams(catalog=str(catalog), survey=SURVEY))
+    finally:
+        running.clear()
+        sampler.join()
+    assert summary.computed == 4 and summary.points > 0
+    assert len(seen_during_run) >= 3 and max(seen_during_run) == 0, seen_during_run
 
     # The scheduler forgets the parts' tasks a moment after the client releases them.
     deadline = time.monotonic() + 30
-    while (count := held()) and time.monotonic() < deadline:
+    while (count := held((Shard, ImageJob))) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert count == 0, f"{count} Shards and jobs are still held"
 

@@ -10,7 +10,15 @@ import pytest
 from plas.config import EngineConfig, PropagationConfig
 from plas.engine.features import build_encoder
 from plas.labels.points import Points
-from plas.stage_one import ImageJob, SurveyStore, propagate_jobs, quarantine_outcomes
+from plas.stage_one import (
+    ImageJob,
+    OutcomeTally,
+    SurveyStore,
+    plan_survey,
+    propagate_jobs,
+    quarantine_outcomes,
+    split_ranges,
+)
 from plas.store.masks import MaskStore
 from plas.store.parquet import read_quarantine
 
@@ -52,8 +60,20 @@ def test_bad_images_are_quarantined_the_rest_stored_and_a_rerun_skips_them(tmp_p
     assert store.attrs("suim", "good")["cache_key"] == "key-good"
     mask, agreement = store.read("suim", "good")
     assert mask.shape == (448, 480) and agreement is not None
-    assert quarantine_outcomes(root, "suim", outcomes) == 2
+    tally = OutcomeTally.of(outcomes[:2]) + OutcomeTally.of(outcomes[2:])
+    assert tally.count("quarantined") == 2 and tally.count("computed") == 1
+    assert tally.computed_seconds == sum(o.seconds for o in outcomes) > 0
+    assert quarantine_outcomes(root, "suim", tally.quarantined) == 2
     assert set(read_quarantine(root, "suim")["item"]) == {"outside", "broken"}
+
+    plan = plan_survey(root, "suim", jobs, overwrite=False)  # only "good" is stored, first
+    assert (plan.images, plan.points, plan.pending, plan.pending_images) == (
+        4,
+        62,
+        (range(1, 4),),
+        3,
+    )
+    assert plan_survey(root, "suim", jobs, overwrite=True).pending == (range(4),)
 
     again = propagate_jobs(jobs, CONFIG, sink, encoder=encoder, batch_size=4)
     assert {o.image_id: o.status for o in again}["good"] == "already_stored"
@@ -61,3 +81,10 @@ def test_bad_images_are_quarantined_the_rest_stored_and_a_rerun_skips_them(tmp_p
     (recomputed,) = propagate_jobs(rekeyed, CONFIG, sink, encoder=encoder)
     assert recomputed.status == "computed"
     assert store.attrs("suim", "good")["cache_key"] == "key-changed"
+
+
+def test_job_positions_split_into_groups_of_at_most_the_size_in_order():
+    spans = (range(0, 5), range(7, 9))
+    assert split_ranges(spans, 3) == [(range(0, 3),), (range(3, 5), range(7, 8)), (range(8, 9),)]
+    assert split_ranges(spans, 10) == [spans]
+    assert split_ranges((), 4) == []
