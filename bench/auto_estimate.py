@@ -51,19 +51,19 @@ from plas.config import PropagationConfig
 from plas.engine.auto import (
     DENSITY_EXPONENT,
     Candidate,
-    candidate_masks,
     candidates_of,
     clustered_standard_error,
     correct_per_image,
     estimate_accuracy,
+)
+from plas.engine.auto.choice import nested_choices, pick, sample_order
+from plas.engine.auto.held_out import (
+    candidate_masks,
     full_resolution_features,
     hold_out_groups,
     mean_given,
-    nested_choices,
     out_of_fold,
-    pick,
     point_ranks,
-    sample_order,
     split_classifiers,
 )
 from plas.engine.features import build_encoder

@@ -56,7 +56,7 @@ from plas.baselines.multilevel import (
 from plas.baselines.registry import MethodRegistry
 from plas.cache_keys import stable_hash
 from plas.config import AutoConfig, PropagationConfig
-from plas.engine.auto import choose_settings, sample_order
+from plas.engine.auto.choice import choose_settings, sample_order
 from plas.engine.density import conflict_scale
 from plas.engine.ensemble import vote
 from plas.engine.features import FullResolutionFeatures, build_encoder, pixel_features

@@ -35,7 +35,7 @@ from pydantic import BaseModel
 from plas.catalog import Catalog, load_catalog
 from plas.config import PropagationConfig
 from plas.engine.auto import DENSITY_EXPONENT, AutoChoice
-from plas.engine.survey import SurveyClassifier
+from plas.engine.classifier import SurveyClassifier
 from plas.stage_one import (
     OutcomeTally,
     SurveyPlan,
@@ -304,16 +304,16 @@ def _summarise(
     choice: AutoChoice | None,
 ) -> PropagationSummary:
     """Images not sent to any shard were already stored under their key."""
-    computed = tally.count("computed")
+    computed = tally.counts["computed"]
     return PropagationSummary(
         survey=survey,
         images=plan.images,
         points=plan.points,
         shards=len(shards),
         computed=computed,
-        already_stored=plan.images - tally.images + tally.count("already_stored"),
-        quarantined=tally.count("quarantined"),
-        no_points=tally.count("no_points"),
+        already_stored=plan.images - tally.images + tally.counts["already_stored"],
+        quarantined=tally.counts["quarantined"],
+        no_points=tally.counts["no_points"],
         seconds=time.perf_counter() - started,
         engine_seconds_per_image=tally.computed_seconds / computed if computed else 0.0,
         auto=None if choice is None else choice.to_json(),

@@ -19,7 +19,7 @@ from distributed import WorkerPlugin, get_worker
 from plas.cache_keys import cache_key
 from plas.config import EngineConfig, PropagationConfig
 from plas.engine.auto import AutoChoice
-from plas.engine.survey import SurveyClassifier
+from plas.engine.classifier import SurveyClassifier
 from plas.stage_one import (
     ImageJob,
     OutcomeTally,

@@ -24,9 +24,9 @@ import numpy as np
 from plas.cache_keys import cache_key
 from plas.catalog import Catalog
 from plas.config import PropagationConfig
-from plas.engine.auto import AutoChoice, choose_settings, sample_order
+from plas.engine.auto import AutoChoice
+from plas.engine.classifier import SurveyClassifier
 from plas.engine.result import PropagationResult
-from plas.engine.survey import SurveyClassifier
 from plas.labels.labelset import LabelSet
 from plas.labels.points import Points
 from plas.quarantine import Rejection
@@ -70,33 +70,28 @@ class OutcomeTally:
     the computed images' engine seconds, and the quarantined outcomes themselves (bad input is
     rare, and the quarantine table names each one)."""
 
-    counts: tuple[tuple[ImageStatus, int], ...] = ()
+    counts: Counter[ImageStatus] = field(default_factory=Counter)
     computed_seconds: float = 0.0
     quarantined: tuple[ImageOutcome, ...] = ()
 
     @classmethod
     def of(cls, outcomes: Sequence[ImageOutcome]) -> OutcomeTally:
-        counts = Counter(outcome.status for outcome in outcomes)
         return cls(
-            counts=tuple(sorted(counts.items())),
+            counts=Counter(outcome.status for outcome in outcomes),
             computed_seconds=sum(o.seconds for o in outcomes if o.status == "computed"),
             quarantined=tuple(o for o in outcomes if o.status == "quarantined"),
         )
 
     def __add__(self, other: OutcomeTally) -> OutcomeTally:
-        counts = Counter(dict(self.counts)) + Counter(dict(other.counts))
         return OutcomeTally(
-            counts=tuple(sorted(counts.items())),
+            counts=self.counts + other.counts,
             computed_seconds=self.computed_seconds + other.computed_seconds,
             quarantined=self.quarantined + other.quarantined,
         )
 
-    def count(self, status: ImageStatus) -> int:
-        return dict(self.counts).get(status, 0)
-
     @property
     def images(self) -> int:
-        return sum(count for _, count in self.counts)
+        return self.counts.total()
 
 
 class MaskSink(Protocol):
@@ -267,12 +262,14 @@ def choose_jobs_settings(
     encoder: Any,
     device: str = "cpu",
 ) -> AutoChoice:
-    """``unlabelled_rule: auto`` for a survey's jobs: :func:`plas.engine.auto.choose_settings`
-    on a seeded sample of its readable images, the ``survey`` candidate's classifier also fitted
-    on the points of up to ``config.auto.classifier_images`` other images. Reads the jobs' images
+    """``unlabelled_rule: auto`` for a survey's jobs:
+    :func:`plas.engine.auto.choice.choose_settings` on a seeded sample of its readable images,
+    the ``survey`` candidate's classifier also fitted on the points of up to
+    ``config.auto.classifier_images`` other images. Reads the jobs' images
     and points only (never a dense mask); unreadable images are skipped, left to
     :func:`propagate_jobs` to quarantine. Raises ValueError when no readable image has two
     points."""
+    from plas.engine.auto.choice import choose_settings, sample_order
     from plas.engine.survey import point_features
 
     auto = config.auto
@@ -386,7 +383,8 @@ def plan_survey(root: str, survey: str, jobs: Sequence[ImageJob], overwrite: boo
 
 
 def _runs(flags: Sequence[bool]) -> tuple[range, ...]:
-    """The positions of the true flags as maximal ranges: a fresh or grown survey is one or two."""
+    """The positions of the true flags as maximal ranges: one for a fresh survey, one per run of
+    new names for a grown one."""
     runs, start = [], None
     for position, flag in enumerate([*flags, False]):
         if flag and start is None:
@@ -403,10 +401,10 @@ def split_ranges(spans: Sequence[range], size: int) -> list[tuple[range, ...]]:
     group: list[range] = []
     room = size
     for span in spans:
-        while len(span):
-            group.append(span[:room])
-            room -= len(group[-1])
-            span = span[len(group[-1]) :]
+        while span:
+            taken, span = span[:room], span[room:]
+            group.append(taken)
+            room -= len(taken)
             if room == 0:
                 groups.append(tuple(group))
                 group, room = [], size

@@ -16,17 +16,9 @@ import plas.images
 import plas.labels.masks
 from plas.catalog import load_catalog
 from plas.config import AutoConfig, EngineConfig, PropagationConfig
-from plas.engine.auto import (
-    DENSITY_EXPONENT,
-    Candidate,
-    Score,
-    choose_settings,
-    estimate_accuracy,
-    nested_choices,
-    pick,
-    point_ranks,
-    sample_order,
-)
+from plas.engine.auto import DENSITY_EXPONENT, Candidate, Score, estimate_accuracy
+from plas.engine.auto.choice import choose_settings, nested_choices, pick, sample_order
+from plas.engine.auto.held_out import point_ranks
 from plas.engine.features import build_encoder
 from plas.engine.pipeline import propagate
 from plas.images import read_image

@@ -10,6 +10,7 @@ from skimage.color import rgb2lab
 
 from plas.config import PAPER_ENSEMBLE, EngineConfig, MemberConfig
 from plas.engine.assign import CANDIDATES, assign_pixels, connected_segments
+from plas.engine.classifier import SurveyClassifier
 from plas.engine.ensemble import vote
 from plas.engine.features import (
     FullResolutionFeatures,
@@ -32,7 +33,7 @@ from plas.engine.superpixels import (
     optimise_centres,
     with_ones,
 )
-from plas.engine.survey import SurveyClassifier, fit_survey_classifier
+from plas.engine.survey import fit_survey_classifier
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -279,6 +279,42 @@ def test_interrupted_run_recomputes_only_unfinished_images(
     assert_one_intact_mask_per_image(catalog)
 
 
+TORCH_FREE_RUN = """
+import sys
+
+class NoTorch:
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] == "torch":
+            raise ImportError(f"the flow process imported {name}")
+
+sys.meta_path.insert(0, NoTorch())
+from plas_flows.params import PropagateParams
+from plas_flows.propagate import propagate_survey
+summary = propagate_survey(PropagateParams(catalog=sys.argv[1], survey=sys.argv[2]))
+assert (summary.computed, summary.quarantined) == (2, 0), summary
+import plas.engine.auto  # what a cached auto choice needs to unpickle
+print("torch-free")
+"""
+
+
+def test_the_flow_process_never_imports_torch(tmp_path, suim_dir, prefect_api, scheduler):
+    """The flow only orchestrates: torch (about 470 MB of a process) loads on the workers
+    alone, also for the 'survey' rule, whose classifier the flow caches and ships."""
+    catalog = write_catalog(tmp_path, suim_dir, n_images=2)
+    text = catalog.read_text().replace("max_steps: 10}", "max_steps: 10, unlabelled_rule: survey}")
+    catalog.write_text(text)
+    ingest(catalog)
+    run = subprocess.run(
+        [sys.executable, "-c", TORCH_FREE_RUN, str(catalog), SURVEY],
+        cwd=REPO,
+        env={**os.environ, "PREFECT_API_URL": prefect_api},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0 and "torch-free" in run.stdout, run.stderr[-3000:]
+
+
 def test_bad_image_is_quarantined_not_retried(tmp_path, suim_dir, prefect_api, scheduler):
     catalog = write_catalog(tmp_path, suim_dir, n_images=2)
     ingest(catalog)

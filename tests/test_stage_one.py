@@ -61,7 +61,7 @@ def test_bad_images_are_quarantined_the_rest_stored_and_a_rerun_skips_them(tmp_p
     mask, agreement = store.read("suim", "good")
     assert mask.shape == (448, 480) and agreement is not None
     tally = OutcomeTally.of(outcomes[:2]) + OutcomeTally.of(outcomes[2:])
-    assert tally.count("quarantined") == 2 and tally.count("computed") == 1
+    assert tally.counts["quarantined"] == 2 and tally.counts["computed"] == 1
     assert tally.computed_seconds == sum(o.seconds for o in outcomes) > 0
     assert quarantine_outcomes(root, "suim", tally.quarantined) == 2
     assert set(read_quarantine(root, "suim")["item"]) == {"outside", "broken"}

@@ -21,6 +21,7 @@ from torch import nn
 
 from plas.config import EngineConfig, MemberConfig, PropagationConfig
 from plas.engine.assign import assign_pixels, connected_segments
+from plas.engine.classifier import SurveyClassifier
 from plas.engine.density import conflict_scale
 from plas.engine.ensemble import vote
 from plas.engine.features import (
@@ -38,7 +39,6 @@ from plas.engine.grid import grid_for
 from plas.engine.propagate import segment_classes
 from plas.engine.result import PropagationResult
 from plas.engine.superpixels import PointFeatures, optimise_centres
-from plas.engine.survey import SurveyClassifier
 from plas.labels import IGNORE
 from plas.labels.points import Points
 from plas.seeds import derive_seed
@@ -88,7 +88,7 @@ def propagate(
     if config.engine.unlabelled_rule == "auto":
         raise ValueError(
             "unlabelled_rule 'auto' is a survey's choice, not a rule: resolve it first with "
-            "plas.engine.auto.choose_settings (the flows and plas.stage_one do)"
+            "plas.engine.auto.choice.choose_settings (the flows and plas.stage_one do)"
         )
     if config.engine.unlabelled_rule == "survey" and survey_classifier is None:
         raise ValueError(

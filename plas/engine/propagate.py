@@ -26,8 +26,8 @@ from scipy.sparse.csgraph import connected_components
 
 from plas.config import EngineConfig, MemberConfig
 from plas.engine.assign import segment_borders
+from plas.engine.classifier import SurveyClassifier
 from plas.engine.features import FullResolutionFeatures
-from plas.engine.survey import SurveyClassifier
 from plas.labels import IGNORE
 
 

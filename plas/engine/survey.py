@@ -8,19 +8,20 @@ with the in-image evidence of the membership kernel (:mod:`plas.engine.propagate
 only the points given as input, never the pixels or points being scored.
 
 The classifier is multinomial logistic regression (scikit-learn) on standardised features; it is
-kept as plain arrays so a flow can cache it and ship it to workers.
+kept as plain arrays (:class:`plas.engine.classifier.SurveyClassifier`) so a flow can cache it
+and ship it to workers without importing torch.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
 from plas.config import EngineConfig
+from plas.engine.classifier import SurveyClassifier
 from plas.engine.features import (
     encode,
     inference_encoder,
@@ -32,57 +33,6 @@ from plas.engine.grid import Grid, grid_for
 from plas.labels.points import Points
 
 MIN_POINTS = 2  # a classifier needs at least two labelled points of two classes
-
-
-@dataclass(frozen=True)
-class SurveyClassifier:
-    """p(class | feature T) for ``num_classes`` classes: softmax(((T - mean) / scale) W + b).
-
-    ``classes`` lists the class indices that had points; the others get probability 0.
-    """
-
-    mean: np.ndarray  # [C_T]
-    scale: np.ndarray  # [C_T]
-    weights: np.ndarray  # [C_T, K]
-    bias: np.ndarray  # [K]
-    classes: np.ndarray  # [K] class indices
-    num_classes: int
-
-    def probabilities(self, features: torch.Tensor) -> torch.Tensor:
-        """Class probabilities of feature rows [S, C_T]: float32 [S, num_classes]."""
-        device = features.device
-        standard = (features.float() - _tensor(self.mean, device)) / _tensor(self.scale, device)
-        logits = standard @ _tensor(self.weights, device) + _tensor(self.bias, device)
-        known = torch.softmax(logits, dim=1)  # [S, K]
-        full = torch.zeros(features.shape[0], self.num_classes, device=device)
-        full[:, torch.as_tensor(self.classes, device=device)] = known
-        return full
-
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        """Plain arrays (``np.savez`` or a cache can hold them); :meth:`from_arrays` inverts."""
-        return {
-            "mean": self.mean,
-            "scale": self.scale,
-            "weights": self.weights,
-            "bias": self.bias,
-            "classes": self.classes,
-            "num_classes": np.array(self.num_classes),
-        }
-
-    @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> SurveyClassifier:
-        return cls(
-            mean=np.asarray(arrays["mean"], np.float32),
-            scale=np.asarray(arrays["scale"], np.float32),
-            weights=np.asarray(arrays["weights"], np.float32),
-            bias=np.asarray(arrays["bias"], np.float32),
-            classes=np.asarray(arrays["classes"], np.int64),
-            num_classes=int(arrays["num_classes"]),
-        )
-
-
-def _tensor(array: np.ndarray, device: torch.device) -> torch.Tensor:
-    return torch.as_tensor(array, dtype=torch.float32, device=device)
 
 
 def point_features(

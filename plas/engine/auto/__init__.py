@@ -12,10 +12,14 @@ with. Only the points given to it are read: never a dense mask, never another su
   its leave-one-image-out form (:func:`nested_choices`)
 - :mod:`plas.engine.auto.estimate`: the accuracy the survey's masks can expect
   (:class:`Estimate`), and its standard errors with images as clusters
+- :mod:`plas.engine.auto.record`: what was chosen (:class:`AutoChoice`)
+
+This package exports the plain-data parts only. The choice and the held-out propagation need
+torch, so they are imported from their modules: a flow process that only holds, caches and
+reports an :class:`AutoChoice` never loads torch.
 """
 
 from plas.engine.auto.candidates import Candidate, Score, candidates_of
-from plas.engine.auto.choice import AutoChoice, choose_settings, nested_choices, pick, sample_order
 from plas.engine.auto.estimate import (
     DENSITY_EXPONENT,
     Estimate,
@@ -23,15 +27,7 @@ from plas.engine.auto.estimate import (
     correct_per_image,
     estimate_accuracy,
 )
-from plas.engine.auto.held_out import (
-    candidate_masks,
-    full_resolution_features,
-    hold_out_groups,
-    mean_given,
-    out_of_fold,
-    point_ranks,
-    split_classifiers,
-)
+from plas.engine.auto.record import AutoChoice
 
 __all__ = [
     "DENSITY_EXPONENT",
@@ -39,19 +35,8 @@ __all__ = [
     "Candidate",
     "Estimate",
     "Score",
-    "candidate_masks",
     "candidates_of",
-    "choose_settings",
     "clustered_standard_error",
     "correct_per_image",
     "estimate_accuracy",
-    "full_resolution_features",
-    "hold_out_groups",
-    "mean_given",
-    "nested_choices",
-    "out_of_fold",
-    "pick",
-    "point_ranks",
-    "sample_order",
-    "split_classifiers",
 ]

@@ -33,8 +33,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
-from typing import Any
 
 import numpy as np
 import torch
@@ -43,7 +41,6 @@ from torch import nn
 from plas.config import PropagationConfig
 from plas.engine.auto.candidates import Candidate, Score, candidates_of
 from plas.engine.auto.estimate import (
-    Estimate,
     clustered_standard_error,
     correct_per_image,
     estimate_accuracy,
@@ -55,48 +52,11 @@ from plas.engine.auto.held_out import (
     out_of_fold,
     split_classifiers,
 )
+from plas.engine.auto.record import AutoChoice
 from plas.engine.survey import MIN_POINTS
 from plas.labels.points import Points
 from plas.metrics import confusion_matrix, scores
 from plas.seeds import derive_seed
-
-
-@dataclass(frozen=True)
-class AutoChoice:
-    """What :func:`choose_settings` chose, the default it kept or replaced, every candidate's
-    scores, and the estimate."""
-
-    chosen: Candidate
-    default: Candidate
-    scores: tuple[Score, ...]
-    estimate: Estimate
-    image_ids: tuple[str, ...]
-    held_out_points: int
-    seconds: float
-
-    def to_json(self) -> dict[str, Any]:
-        """Plain JSON values, for mask attributes and the run summary."""
-        return {
-            "rule": self.chosen.rule,
-            "conflict_factor": self.chosen.conflict_factor,
-            "default_rule": self.default.rule,
-            "default_conflict_factor": self.default.conflict_factor,
-            "images": len(self.image_ids),
-            "held_out_points": self.held_out_points,
-            "seconds": round(self.seconds, 3),
-            "estimate": asdict(self.estimate),
-            "candidates": [
-                {
-                    "rule": s.candidate.rule,
-                    "conflict_factor": s.candidate.conflict_factor,
-                    "accuracy": s.accuracy,
-                    "class_recall": s.class_recall,
-                    "lead": s.lead,
-                    "lead_se": s.lead_se,
-                }
-                for s in self.scores
-            ],
-        }
 
 
 def sample_order(

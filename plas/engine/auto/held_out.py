@@ -19,6 +19,7 @@ from torch import nn
 
 from plas.config import AutoConfig, PropagationConfig
 from plas.engine.auto.candidates import Candidate
+from plas.engine.classifier import SurveyClassifier
 from plas.engine.ensemble import vote
 from plas.engine.features import (
     FullResolutionFeatures,
@@ -30,7 +31,7 @@ from plas.engine.features import (
 from plas.engine.grid import grid_for
 from plas.engine.pipeline import propagate
 from plas.engine.propagate import segment_classes
-from plas.engine.survey import SurveyClassifier, features_at_points, fit_survey_classifier
+from plas.engine.survey import features_at_points, fit_survey_classifier
 from plas.labels.points import Points
 from plas.seeds import derive_seed
 
