@@ -116,13 +116,14 @@ def propagate_shard_task(
     return sum(client.gather(futures), OutcomeTally())
 
 
-def _classifier_cache_key(context: Any, parameters: dict[str, Any]) -> str:
+def _survey_key(context: Any, parameters: dict[str, Any]) -> str:
+    """The cache key of a once-per-survey step: its ``survey_key`` parameter (a SurveyPlan key)."""
     return parameters["survey_key"]
 
 
 @task(
     name="fit-survey-classifier",
-    cache_policy=CacheKeyFnPolicy(cache_key_fn=_classifier_cache_key),
+    cache_policy=CacheKeyFnPolicy(cache_key_fn=_survey_key),
     persist_result=True,
     retries=2,
     retry_condition_fn=is_transient,
@@ -138,13 +139,9 @@ def fit_survey_classifier_task(
     return classifier
 
 
-def _settings_cache_key(context: Any, parameters: dict[str, Any]) -> str:
-    return parameters["survey_key"]
-
-
 @task(
     name="choose-survey-settings",
-    cache_policy=CacheKeyFnPolicy(cache_key_fn=_settings_cache_key),
+    cache_policy=CacheKeyFnPolicy(cache_key_fn=_survey_key),
     persist_result=True,
     retries=2,
     retry_condition_fn=is_transient,
@@ -255,7 +252,7 @@ def propagate(catalog: Catalog, params: PropagateParams) -> PropagationSummary:
             key=f"propagation-{_artifact_slug(params.survey)}",
             description=f"{params.survey}: shards done",
         )
-        register_encoder_plugin(client, shards, catalog.compute.device)
+        register_encoder_plugin(client, shards, device)
         resources = runtime.gpu_resources(client)
         futures = [
             propagate_shard_task.submit(shard, index, part_size, resources, jobs)
