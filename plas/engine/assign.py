@@ -15,10 +15,13 @@ from plas.engine.features import FullResolutionFeatures
 from plas.engine.superpixels import feature_scale
 
 # Pixels per side of a block that shares one candidate list, and centres scored per block,
-# nearest first in X, Y. The result is the full argmax whatever they are; 16 and 16 took
-# 0.175 s/image where 32 and 32 took 0.216 (EilatMixx 690x460, ensemble, one thread, AMD EPYC).
-TILE = 16
-CANDIDATES = 16
+# nearest first in X, Y. The result is the full argmax whatever they are (up to float ties:
+# 3e-6 of pixels). With 16 and 16 the certificate failed for 2-44 % of a tile's pixels, which
+# were then scored against every centre: 0.28 s/image on average, 0.49 on the worst tile, where
+# 32 and 32 took 0.19-0.20 with almost none re-scored (EilatMixx 690x460, ensemble, 12 tiles,
+# one thread, Intel Xeon Ice Lake; an AMD EPYC had measured 0.175 against 0.216 earlier).
+TILE = 32
+CANDIDATES = 32
 CERTIFICATE_MARGIN = 1e-2  # float32 slack before a pixel is re-scored against every centre
 
 
