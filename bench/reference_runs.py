@@ -11,7 +11,8 @@ imports, so start-up is not counted:
   compiled dependency, ``torch_scatter.scatter(..., reduce="mean")``, and the unused
   ``torchmetrics`` import are stood in for by small modules placed on its path.
 - ``--compare REV`` runs ``plas.propagate`` from a ``git worktree`` of REV (imported ahead of
-  the installed package) and returns its masks, so the table can show pixel agreement.
+  the installed package) and returns its masks, so the table can show pixel agreement, and its
+  encoder share.
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ class ReferenceRun:
     system_seconds_per_image: float
     minor_faults_per_image: float
     masks: list[np.ndarray]
+    encoder_share: float | None = None  # features phase / engine total; this project's code only
 
 
 def write_tiles(folder: Path, names, images, masks, points) -> Path:
@@ -152,8 +154,9 @@ class _Meter:
         self.system = end.ru_stime - self.usage.ru_stime
         self.faults = end.ru_minflt - self.usage.ru_minflt
 
-    def report(self, images: int, label: str, masks: list[str]) -> dict:
+    def report(self, images: int, label: str, masks: list[str], **extra: float) -> dict:
         return {
+            **extra,
             "label": label,
             "seconds_per_image": self.seconds / images,
             "cpu_seconds_per_image": self.cpu / images,
@@ -227,7 +230,10 @@ def _revision_child(tree: str, tiles_dir: str, method: str, batch: str, report: 
     for name, result in zip(names, results):
         masks.append(str(out / f"{Path(name).stem}.png"))
         Image.fromarray(result.mask).save(masks[-1])
-    Path(report).write_text(json.dumps(meter.report(len(names), f"{method}", masks)))
+    features = sum(result.timings["features"] for result in results)
+    total = sum(result.timings["total"] for result in results)
+    measured = meter.report(len(names), method, masks, encoder_share=features / total)
+    Path(report).write_text(json.dumps(measured))
 
 
 if __name__ == "__main__":

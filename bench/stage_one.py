@@ -116,7 +116,7 @@ class Measured:
     cpu_seconds: float
     system_seconds: float
     minor_faults: float
-    encoder_share: float | None  # features phase / engine total; None for other code
+    encoder_share: float | None  # features phase / engine total; None for the authors' code
     masks: list[np.ndarray]
 
 
@@ -178,7 +178,7 @@ def cpu_model() -> str:
 def _measured(run: ReferenceRun) -> Measured:
     return Measured(
         run.seconds_per_image, run.cpu_seconds_per_image, run.system_seconds_per_image,
-        run.minor_faults_per_image, None, run.masks,
+        run.minor_faults_per_image, run.encoder_share, run.masks,
     )  # fmt: skip
 
 
