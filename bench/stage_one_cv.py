@@ -297,10 +297,11 @@ def run_trained_encoders(
     log: Callable[[str], None],
     iterations: int | None = None,
     dense_counts: Sequence[int] | None = None,
+    objectives: Sequence[str] = ("dense", "points"),
 ) -> None:
     """Per held-out fold, an encoder trained on the other folds' dense masks and one trained on
-    their points only (``ENCODER_POINTS`` per tile, draw 0), then PLAS with each on the fold at
-    ``counts`` (the dense encoder at ``dense_counts`` when given)."""
+    their points only (``ENCODER_POINTS`` per tile, draw 0), each of ``objectives``, then PLAS
+    with each on the fold at ``counts`` (the dense encoder at ``dense_counts`` when given)."""
     from plas.config import EncoderTrainConfig
     from plas.encoder.data import EncoderSample
     from plas.encoder.train import fit_encoder
@@ -308,7 +309,7 @@ def run_trained_encoders(
     for fold in sorted(set(folds.values())):
         train = [t for t in tiles if folds[t.photo] != fold]
         test = [t for t in tiles if folds[t.photo] == fold]
-        for labels in ("dense", "points"):
+        for labels in objectives:
             method = encoder_method(labels)
             label_counts = dense_counts if labels == "dense" and dense_counts else counts
             if all(
@@ -787,6 +788,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "encoders (dense masks and points only), e.g. 100,300; none by default"
     )  # fmt: skip
     parser.add_argument("--encoder-iterations", type=int, help="default: EncoderTrainConfig's")
+    parser.add_argument(
+        "--encoder-objectives", default="dense,points", help="which encoders --encoders trains"
+    )
     parser.add_argument("--skip-plas", action="store_true", help="baselines only")
     parser.add_argument(
         "--auto", action="store_true",
@@ -838,10 +842,11 @@ def main(argv: list[str] | None = None) -> int:
         print(message, file=sys.stderr, flush=True)
 
     encoder_counts = [int(c) for c in args.encoders.split(",") if c]
+    objectives = [o for o in args.encoder_objectives.split(",") if o]
     if args.encoders_only:
         dense_counts = [int(c) for c in args.dense_encoders.split(",") if c]
         run_trained_encoders(tiles, folds, encoder_counts, args.draws, cache, num_classes, log,
-                             args.encoder_iterations, dense_counts)  # fmt: skip
+                             args.encoder_iterations, dense_counts, objectives)  # fmt: skip
         return 0
     if args.auto:
         for count in [] if args.table_only else counts:  # a stopped run has whole counts
@@ -856,7 +861,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.skip_plas:
             run_plas(tiles, counts, args.draws, factors, cache, num_classes, log, args.tune_below)
         run_trained_encoders(tiles, folds, encoder_counts, args.draws, cache, num_classes, log,
-                             args.encoder_iterations)  # fmt: skip
+                             args.encoder_iterations, objectives=objectives)  # fmt: skip
     print_table(cache, tiles, folds, counts, args.draws, factors, baselines)
     return 0
 
