@@ -785,7 +785,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--splits", type=int, default=2, help="--moorea: random halvings")
     parser.add_argument(
         "--encoders", default="", help="point counts at which to train and score per-fold "
-        "encoders (dense masks and points only), e.g. 100,300; none by default"
+        "encoders (--encoder-objectives), e.g. 100,300; none by default"
     )  # fmt: skip
     parser.add_argument("--encoder-iterations", type=int, help="default: EncoderTrainConfig's")
     parser.add_argument(
