@@ -298,6 +298,7 @@ def run_trained_encoders(
     iterations: int | None = None,
     dense_counts: Sequence[int] | None = None,
     objectives: Sequence[str] = ("dense", "points"),
+    learning_rate: float | None = None,
 ) -> None:
     """Per held-out fold, an encoder trained on the other folds' dense masks and one trained on
     their points only (``ENCODER_POINTS`` per tile, draw 0), each of ``objectives``, then PLAS
@@ -325,7 +326,7 @@ def run_trained_encoders(
             ]  # fmt: skip
             started = time.perf_counter()
             trained = fit_encoder(
-                samples, EncoderTrainConfig(labels=labels, scale=1.0, **({"iterations": iterations} if iterations else {})),
+                samples, EncoderTrainConfig(labels=labels, scale=1.0, **_encoder_overrides(iterations, learning_rate)),
                 out_dir=cache.folder / "encoders" / f"fold{fold}-{labels}", progress=log,
             )  # fmt: skip
             log(f"encoder fold {fold} {labels}: {time.perf_counter() - started:.0f} s")
@@ -344,6 +345,12 @@ def run_trained_encoders(
                         matrix = tile.confusion(mask, num_classes)
                         cache.put(method, count, tile.name, draw, matrix)
             cache.save()
+
+
+def _encoder_overrides(iterations: int | None, learning_rate: float | None) -> dict[str, float]:
+    """The EncoderTrainConfig fields the command line set (the others keep their defaults)."""
+    given = {"iterations": iterations, "learning_rate": learning_rate}
+    return {name: value for name, value in given.items() if value is not None}
 
 
 AUTO = "plas auto"
@@ -791,6 +798,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--encoder-objectives", default="dense,points", help="which encoders --encoders trains"
     )
+    parser.add_argument("--encoder-learning-rate", type=float, help="default: EncoderTrainConfig's")
     parser.add_argument("--skip-plas", action="store_true", help="baselines only")
     parser.add_argument(
         "--auto", action="store_true",
@@ -846,7 +854,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.encoders_only:
         dense_counts = [int(c) for c in args.dense_encoders.split(",") if c]
         run_trained_encoders(tiles, folds, encoder_counts, args.draws, cache, num_classes, log,
-                             args.encoder_iterations, dense_counts, objectives)  # fmt: skip
+                             args.encoder_iterations, dense_counts, objectives,
+                             args.encoder_learning_rate)  # fmt: skip
         return 0
     if args.auto:
         for count in [] if args.table_only else counts:  # a stopped run has whole counts
@@ -861,7 +870,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.skip_plas:
             run_plas(tiles, counts, args.draws, factors, cache, num_classes, log, args.tune_below)
         run_trained_encoders(tiles, folds, encoder_counts, args.draws, cache, num_classes, log,
-                             args.encoder_iterations, objectives=objectives)  # fmt: skip
+                             args.encoder_iterations, objectives=objectives,
+                             learning_rate=args.encoder_learning_rate)  # fmt: skip
     print_table(cache, tiles, folds, counts, args.draws, factors, baselines)
     return 0
 
