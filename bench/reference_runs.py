@@ -70,6 +70,12 @@ class ReferenceRun:
     encoder_share: float | None = None  # features phase / engine total; this project's code only
 
 
+def encoder_share(results) -> float:
+    """The features phase's share of the engine's time over ``plas.propagate`` results."""
+    features = sum(result.timings["features"] for result in results)
+    return features / sum(result.timings["total"] for result in results)
+
+
 def write_tiles(folder: Path, names, images, masks, points) -> Path:
     """Images as PNG and one ``tiles.npz`` (names, masks, points) for the children."""
     (folder / "images").mkdir(parents=True, exist_ok=True)
@@ -230,9 +236,7 @@ def _revision_child(tree: str, tiles_dir: str, method: str, batch: str, report: 
     for name, result in zip(names, results):
         masks.append(str(out / f"{Path(name).stem}.png"))
         Image.fromarray(result.mask).save(masks[-1])
-    features = sum(result.timings["features"] for result in results)
-    total = sum(result.timings["total"] for result in results)
-    measured = meter.report(len(names), method, masks, encoder_share=features / total)
+    measured = meter.report(len(names), method, masks, encoder_share=encoder_share(results))
     Path(report).write_text(json.dumps(measured))
 
 

@@ -48,7 +48,13 @@ from plas.labels.points import Points
 from plas.metrics import pooled_confusion, scores
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from reference_runs import ReferenceRun, run_official, run_revision, write_tiles  # noqa: E402
+from reference_runs import (  # noqa: E402
+    ReferenceRun,
+    encoder_share,
+    run_official,
+    run_revision,
+    write_tiles,
+)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 HALF_RES = (690, 460)
@@ -142,10 +148,8 @@ def run_method(config: PropagationConfig, tiles: list[Tile], device: str, batch:
     system = end.ru_stime - usage.ru_stime
     faults = end.ru_minflt - usage.ru_minflt
     masks = [result.mask for result in results]
-    features = sum(result.timings["features"] for result in results)
-    total = sum(result.timings["total"] for result in results)
     n = len(tiles)
-    return Measured(elapsed / n, cpu / n, system / n, faults / n, features / total, masks)
+    return Measured(elapsed / n, cpu / n, system / n, faults / n, encoder_share(results), masks)
 
 
 def tiles_confusion(masks: list[np.ndarray], tiles: list[Tile], num_classes: int) -> np.ndarray:
