@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from plas.config import EngineConfig
-from plas.engine.superpixels import _Adam, _Plateau, loss_and_gradient, with_ones
+from plas.engine.superpixels import _Adam, _Plateau, class_slots_of, loss_and_gradient, with_ones
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -59,13 +59,13 @@ def test_each_loss_term_and_gradient_match_the_direct_formula():
     points = torch.stack([p[1] for p in problems])
     classes = torch.stack([p[2] for p in problems])
     centres = torch.stack([p[3] for p in problems])
-    conflicts = (classes[:, :, None] != classes[:, None, :]).double()
+    class_slots, slots = class_slots_of(list(classes), classes.shape[1])
     st = torch.tensor([m[0] for m in members])
     sx = torch.tensor([m[1] for m in members])
     lam = torch.tensor([m[2] for m in members])
     counts = torch.full((3,), classes.shape[1])
     loss, distortion, conflict, gradient = loss_and_gradient(
-        with_ones(features), with_ones(points), conflicts, counts, centres, sx, st, lam
+        with_ones(features), with_ones(points), class_slots, slots, counts, centres, sx, st, lam
     )
     for a in range(3):
         live = centres[a].clone().requires_grad_()
@@ -81,12 +81,12 @@ def test_each_loss_term_and_gradient_match_the_direct_formula():
 
 def test_conflict_ignores_padding_and_same_class_pairs():
     features, points, classes, centres = _problem(0, q=4)
-    same = torch.zeros(1, 6, 6)  # four real points of one class, two padding rows
+    same = class_slots_of([torch.zeros(4, dtype=torch.long)], 6)  # two padding rows
     padded = torch.cat((points, torch.rand(2, points.shape[1])))[None]
     _, _, conflict, _ = loss_and_gradient(
         with_ones(features[None]),
         with_ones(padded),
-        same,
+        *same,
         torch.tensor([4]),
         centres[None],
         torch.tensor([0.6]),
@@ -95,12 +95,11 @@ def test_conflict_ignores_padding_and_same_class_pairs():
     )
     assert conflict.item() == 0.0
     # The padded problem's conflict equals the unpadded one's.
-    mixed = torch.zeros(1, 6, 6)
-    mixed[0, :4, :4] = (classes[:4, None] != classes[None, :4]).double()
+    mixed = class_slots_of([classes[:4]], 6)
     _, _, padded_conflict, _ = loss_and_gradient(
         with_ones(features[None]),
         with_ones(padded),
-        mixed,
+        *mixed,
         torch.tensor([4]),
         centres[None],
         torch.tensor([0.6]),
@@ -110,7 +109,8 @@ def test_conflict_ignores_padding_and_same_class_pairs():
     _, _, want, _ = loss_and_gradient(
         with_ones(features[None]),
         with_ones(points[None, :4]),
-        mixed[:, :4, :4],
+        mixed[0][:, :4],
+        mixed[1],
         torch.tensor([4]),
         centres[None],
         torch.tensor([0.6]),

@@ -251,7 +251,8 @@ def test_a_point_at_the_origin_counts_in_the_conflict_loss():
     _, _, conflict, _ = loss_and_gradient(
         with_ones(pixel),
         with_ones(torch.cat((points.xy, points.features), -1)),
-        points.conflicts,
+        points.class_slots,
+        points.slots,
         points.counts,
         centres,
         torch.tensor([0.6]),

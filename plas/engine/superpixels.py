@@ -28,14 +28,19 @@ LOGIT_RANGE = 30.0  # see floored_softmax_
 class PointFeatures:
     """The labelled pixels of every image of a batch, padded to the most points of any image.
 
-    ``xy [B, Q, 2]``, ``features [B, Q, C_T]``, ``conflicts [B, Q, Q]`` (1 where both are real
-    points of different classes), ``counts [B]`` (real points per image).
+    ``xy [B, Q, 2]``, ``features [B, Q, C_T]``, ``class_slots [B, Q]`` (int64: 1 + the rank
+    of the point's class among its image's classes, 0 for padding), ``counts [B]`` (real points
+    per image) and ``slots`` (1 + the most classes of any image). Two points conflict when both
+    are real and of different classes: the conflict loss sums over the pairs through per-class
+    sums, without a [Q, Q] matrix (16 MB and a 0.8 GFLOP product per problem and step at 2,000
+    points).
     """
 
     xy: torch.Tensor
     features: torch.Tensor
-    conflicts: torch.Tensor
+    class_slots: torch.Tensor
     counts: torch.Tensor
+    slots: int
 
     @classmethod
     def gather(
@@ -52,14 +57,22 @@ class PointFeatures:
         device = features.device
         point_xy = torch.zeros(batch, most, 2, device=device)
         point_features = torch.zeros(batch, most, channels, device=device)
-        conflicts = torch.zeros(batch, most, most, device=device)
-        for b, (index, cls_b) in enumerate(zip(pixel_index, classes, strict=True)):
-            q = len(index)
-            point_xy[b, :q] = xy[index]
-            point_features[b, :q] = features[b, index]
-            conflicts[b, :q, :q] = (cls_b[:, None] != cls_b[None, :]).float()
+        for b, index in enumerate(pixel_index):
+            point_xy[b, : len(index)] = xy[index]
+            point_features[b, : len(index)] = features[b, index]
         counts = torch.tensor([len(index) for index in pixel_index], device=device)
-        return cls(point_xy, point_features, conflicts, counts)
+        class_slots, slots = class_slots_of(classes, most)
+        return cls(point_xy, point_features, class_slots, counts, slots)
+
+
+def class_slots_of(classes: Sequence[torch.Tensor], most: int) -> tuple[torch.Tensor, int]:
+    """``PointFeatures.class_slots [B, most]`` and ``slots`` from each image's point classes
+    [Q_b]."""
+    ranks = [torch.unique(image_classes, return_inverse=True)[1] for image_classes in classes]
+    class_slots = torch.zeros(len(classes), most, dtype=torch.int64, device=classes[0].device)
+    for b, rank in enumerate(ranks):
+        class_slots[b, : len(rank)] = 1 + rank
+    return class_slots, 1 + max([int(rank.max()) + 1 for rank in ranks if len(rank)] + [1])
 
 
 def initial_centres(xy: torch.Tensor, features: torch.Tensor, grid: Grid) -> torch.Tensor:
@@ -158,7 +171,8 @@ def with_ones(rows: torch.Tensor) -> torch.Tensor:
 def loss_and_gradient(
     rows: torch.Tensor,
     point_rows: torch.Tensor,
-    conflicts: torch.Tensor,
+    class_slots: torch.Tensor,
+    slots: int,
     counts: torch.Tensor,
     centres: torch.Tensor,
     sigma_xy: torch.Tensor,
@@ -178,9 +192,10 @@ def loss_and_gradient(
     2 (S_k - F_p), so every term is sum_p c_pk (F_p - S_k) with c = s g - 2 mu / (P K): one GEMM
     over the pixels and one over the points (:func:`_pull`). The pixels' X, Y part also needs
     mu's own pull, a GEMM three columns wide; the points' comes with their GEMM.
-    ``rows [A, P, 1 + D]`` and ``point_rows [A, Q, 1 + D]`` (:func:`with_ones`), ``conflicts
-    [A, Q, Q]`` (symmetric, 0 for padding), ``counts [A]``, ``centres [A, K, D]``; sigmas and
-    ``weight`` [A]; scratch for the pixels and for the points (:class:`Scratch`; fresh if None).
+    ``rows [A, P, 1 + D]`` and ``point_rows [A, Q, 1 + D]`` (:func:`with_ones`),
+    ``class_slots [A, Q]`` and ``slots`` (:class:`PointFeatures`), ``counts [A]``, ``centres
+    [A, K, D]``; sigmas and ``weight`` [A]; scratch for the pixels and for the points
+    (:class:`Scratch`; fresh if None).
     Returns ``(loss [A], distortion [A], conflict [A], gradient [A, K, D])``.
     """
     problems, pixels = rows.shape[:2]
@@ -209,7 +224,15 @@ def loss_and_gradient(
     point_distance, mu_points = point_scratch.views(problems)
     _memberships(point_rows, centres, inv_xy, inv_t, point_distance, mu_points)
     pairs = counts.to(mu_points.dtype).square().clamp_min(1)[:, None, None]
-    conflict_pull = conflicts @ mu_points / pairs  # [A, Q, K]
+    # sum_b [a, b conflict] mu_b = (sum over all real points) - (sum over a's class). The sums
+    # add the points in order whatever the padding (a GEMM's order depends on its shape), so
+    # a problem's result does not depend on the batch it runs in.
+    flat_slots = (class_slots + slots * torch.arange(problems, device=rows.device)[:, None]).ravel()
+    by_slot = mu_points.new_zeros(problems * slots, k)
+    by_slot = by_slot.index_add_(0, flat_slots, mu_points.reshape(-1, k)).view(problems, slots, k)
+    own = torch.gather(by_slot, 1, class_slots[..., None].expand(-1, -1, k))  # [A, Q, K]
+    real = (class_slots > 0)[..., None]
+    conflict_pull = (by_slot[:, 1:].sum(1, keepdim=True) - own).mul_(real).div_(pairs)
     conflict = (conflict_pull * mu_points).sum(dim=(1, 2))
     g_points = 2 * weight[:, None, None] * conflict_pull  # d (lambda conflict) / d mu_points
     d_points = mu_points * (g_points - (g_points * mu_points).sum(-1, keepdim=True))
@@ -268,7 +291,7 @@ def optimise_centres(
     # works on views [:A] instead of ~20 index copies and writes back of the running subset.
     state = {
         "point_rows": point_rows[image_of],  # [BM, Q, 1 + D]
-        "conflicts": points.conflicts[image_of],
+        "class_slots": points.class_slots[image_of],
         "counts": points.counts[image_of],
         # Every step's X, Y in one gather (index_select: advanced indexing was 20x slower).
         "draw_xy": xy.index_select(0, draws.reshape(-1)).view(*draws.shape, 2),  # [BM, S, P, 2]
@@ -290,7 +313,7 @@ def optimise_centres(
             flat_pixels, pixel_xy = state["flat_draws"][slots, draw], state["draw_xy"][slots, draw]
         drawn = _gather_rows(pixel_xy, flat_features, flat_pixels, rows[:running], staging)
         return loss_and_gradient(
-            drawn, state["point_rows"][:running], state["conflicts"][:running],
+            drawn, state["point_rows"][:running], state["class_slots"][:running], points.slots,
             state["counts"][:running], live, state["sigma_xy"][:running],
             state["sigma_t"][:running], state["weight"][:running], scratch, point_scratch,
         )  # fmt: skip
