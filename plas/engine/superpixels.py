@@ -387,8 +387,8 @@ def _pixel_draws(
     seeds: list[int], num_members: int, config: EngineConfig, num_pixels: int
 ) -> torch.Tensor:
     """Pixel indices for every member and step, int64 [B * M, steps + 1, P] (one more draw
-    scores the final iterate), drawn uniformly (with replacement, which at 3000 of ~300k pixels
-    differs from the authors' randperm by ~0.5 % repeats and lets a tiny image use the same
+    scores the final iterate), drawn uniformly (with replacement, which at 1000 of ~300k pixels
+    differs from the authors' randperm by ~0.2 % repeats and lets a tiny image use the same
     code) from a CPU generator per image."""
     per_step = min(config.pixels_per_step, num_pixels)
     draws = []
