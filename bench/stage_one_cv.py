@@ -57,13 +57,19 @@ from plas.baselines.registry import MethodRegistry
 from plas.cache_keys import stable_hash
 from plas.config import AutoConfig, PropagationConfig
 from plas.engine.auto.choice import choose_settings, sample_order
+from plas.engine.context_features import context_features
 from plas.engine.density import conflict_scale
 from plas.engine.ensemble import vote
 from plas.engine.features import FullResolutionFeatures, build_encoder, pixel_features
 from plas.engine.grid import grid_for
 from plas.engine.pipeline import propagate
 from plas.engine.propagate import segment_classes
-from plas.engine.survey import fit_survey_classifier, point_features
+from plas.engine.survey import (
+    features_at_points,
+    fit_survey_classifier,
+    point_features,
+    survey_source,
+)
 from plas.images import read_image
 from plas.labels.labelset import read_labelset
 from plas.labels.masks import read_index_mask, sample_points
@@ -79,6 +85,7 @@ RULES = {
     "features": {"unlabelled_rule": "features"},
     "graph": {"unlabelled_rule": "graph"},
     "survey": {"unlabelled_rule": "survey"},
+    "survey-imagenet": {"unlabelled_rule": "survey", "survey_features": "imagenet"},
 }
 RAREST = 2  # classes in the rare-class table
 
@@ -175,7 +182,13 @@ def run_plas(
     engine = base.engine.model_copy(update={"density": "fixed"})
     encoder = build_encoder(engine)
     for count in counts:
-        classifiers = _survey_classifiers(tiles, count, draws, engine, encoder, num_classes)
+        classifiers = {
+            kind: _survey_classifiers(
+                tiles, count, draws, engine.model_copy(update={"survey_features": kind}),
+                encoder, num_classes,
+            )
+            for kind in ("engine", "imagenet")
+        }  # fmt: skip
         for factor in factors if count < tune_below else [1.0]:
             members = tuple(
                 m.model_copy(update={"conflict_weight": m.conflict_weight * factor})
@@ -196,16 +209,18 @@ def run_plas(
                     features.reshape(features.shape[0], -1).T.contiguous(),
                     grid_for(height, width, engine.num_superpixels), height, width,
                 )  # fmt: skip
+                context = context_features(tile.image, engine.max_side)
                 for draw in todo:
                     points = draw_points(tile, count, draw)
                     result = propagate(tile.image, points, config, encoder=encoder)
                     flat = points.rows.astype(np.int64) * width + points.cols
                     for rule, update in RULES.items():
                         rule_engine = engine.model_copy(update=update)
+                        kind = rule_engine.survey_features
                         masks = np.stack([
                             segment_classes(
                                 segments, flat, points.classes, source, member, rule_engine,
-                                classifiers[draw],
+                                classifiers[kind][draw], context if kind == "imagenet" else None,
                             )[segments]
                             for segments, member in zip(result.segments, members, strict=True)
                         ])  # fmt: skip
@@ -217,14 +232,22 @@ def run_plas(
 
 
 def _survey_classifiers(tiles, count, draws, engine, encoder, num_classes):
-    """Per draw, the survey classifier fitted on every tile's drawn points (the survey's input)."""
+    """Per draw, the survey classifier fitted on every tile's drawn points (the survey's input),
+    on ``engine.survey_features``."""
     rows: dict[int, list[np.ndarray]] = defaultdict(list)
     labels: dict[int, list[np.ndarray]] = defaultdict(list)
     for tile in tiles:
-        features = pixel_features(tile.image, encoder, engine, "cpu")  # [C_T, H, W]
+        own = survey_source(tile.image, engine)
+        if own is None:
+            features = pixel_features(tile.image, encoder, engine, "cpu")  # [C_T, H, W]
         for draw in range(draws):
             points = draw_points(tile, count, draw)
-            rows[draw].append(features[:, points.rows, points.cols].T.numpy())
+            if own is None:
+                rows[draw].append(features[:, points.rows, points.cols].T.numpy())
+            else:
+                rows[draw].append(
+                    features_at_points(own.features, own.grid, tile.mask.shape, points)
+                )
             labels[draw].append(points.classes.astype(np.int64))
     return {
         draw: fit_survey_classifier(
@@ -696,6 +719,12 @@ def moorea_table(images: Sequence[PointImage], num_classes: int, splits: int, me
                 )
                 labels = np.concatenate([p.classes for p, _ in halves]).astype(np.int64)
                 classifier = fit_survey_classifier(rows, labels, num_classes)
+            if method == "plas survey imagenet":
+                rows, labels = point_features(
+                    [item.image for item in images], [p for p, _ in halves],
+                    engine.model_copy(update=MOOREA_ENGINE[method]), encoder,
+                )  # fmt: skip
+                classifier = fit_survey_classifier(rows, labels, num_classes)
             matrix = np.zeros((num_classes, num_classes + 1), np.int64)
             for item, (given, held_out) in zip(images, halves, strict=True):
                 if chosen is None:
@@ -754,17 +783,20 @@ def _moorea_auto(images, given, num_classes, encoder):
     return choice.chosen.apply(base), classifier, note
 
 
+MOOREA_ENGINE = {  # the Moorea table's PLAS rows other than auto: their engine settings
+    "plas survey": {"unlabelled_rule": "survey"},
+    "plas survey imagenet": {"unlabelled_rule": "survey", "survey_features": "imagenet"},
+    "plas fixed": {"density": "fixed"},
+}
+
+
 def _method_mask(method, registry, encoder, image, points, classifier) -> np.ndarray:
     """The mask of a baseline or registry method, or of PLAS with an engine setting changed."""
-    engine_update = {
-        "plas survey": {"unlabelled_rule": "survey"},
-        "plas fixed": {"density": "fixed"},
-    }
-    if method not in engine_update:
+    if method not in MOOREA_ENGINE:
         return registry.method(method)([image], [points])[0].mask
     config = PropagationConfig()
     config = config.model_copy(
-        update={"engine": config.engine.model_copy(update=engine_update[method])}
+        update={"engine": config.engine.model_copy(update=MOOREA_ENGINE[method])}
     )
     return propagate(image, points, config, encoder=encoder, survey_classifier=classifier).mask
 
@@ -790,6 +822,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--moorea", action="store_true", help="the Moorea held-out point table only"
     )
     parser.add_argument("--splits", type=int, default=2, help="--moorea: random halvings")
+    parser.add_argument(
+        "--moorea-methods", default="",
+        help="--moorea: the PLAS rows after the baselines, e.g. 'plas-ensemble,plas survey' "
+        "(default: all, auto included)",
+    )  # fmt: skip
     parser.add_argument(
         "--encoders", default="", help="point counts at which to train and score per-fold "
         "encoders (--encoder-objectives), e.g. 100,300; none by default"
@@ -831,7 +868,9 @@ def main(argv: list[str] | None = None) -> int:
     baselines = [m for m in args.baselines.split(",") if m]
     if args.moorea:
         images, num_classes = load_moorea(args.data / "moorea-coralnet", args.max_side, args.limit)
-        methods = [*baselines, "plas fixed", "plas-ensemble", "plas survey", AUTO]
+        methods = [*baselines, "plas-ensemble", *MOOREA_ENGINE, AUTO]
+        if args.moorea_methods:
+            methods = [*baselines, *args.moorea_methods.split(",")]
         if args.auto:
             methods = ["nearest", "plas-ensemble", AUTO]
         moorea_table(images, num_classes, splits=args.splits, methods=methods)

@@ -107,6 +107,12 @@ class EngineConfig(Strict):
         description="'survey' rule: in-image probability given to a class no labelled segment of "
         "the image has, so the classifier can name classes the image's points missed",
     )
+    survey_features: Literal["engine", "imagenet"] = Field(
+        "engine",
+        description="'survey' rule: what its classifier reads, at the points for fitting and "
+        "pooled per segment for scoring: 'engine', the engine's own feature T; 'imagenet', "
+        "ImageNet EfficientNet-Lite0 stages at strides 8-32 (plas.engine.context_features)",
+    )
     max_side: int | None = Field(
         None, ge=16, description="optimise on an image downscaled to this longest side"
     )

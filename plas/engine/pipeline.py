@@ -39,6 +39,7 @@ from plas.engine.grid import grid_for
 from plas.engine.propagate import segment_classes
 from plas.engine.result import PropagationResult
 from plas.engine.superpixels import PointFeatures, optimise_centres
+from plas.engine.survey import survey_channels, survey_source
 from plas.labels import IGNORE
 from plas.labels.points import Points
 from plas.seeds import derive_seed
@@ -95,6 +96,8 @@ def propagate(
             "unlabelled_rule 'survey' needs a survey_classifier: fit one on the survey's points "
             "with plas.engine.survey.fit_survey_classifier"
         )
+    if config.engine.unlabelled_rule == "survey":
+        _check_classifier(survey_classifier, config.engine)
     device = torch.device(device)
     if encoder is None:
         encoder = build_encoder(config.engine, device)
@@ -125,6 +128,18 @@ def propagate(
             for i, output in zip(batch, outputs, strict=True):
                 results[i] = output
     return results[0] if single else results  # type: ignore[return-value]
+
+
+def _check_classifier(classifier: SurveyClassifier, engine: EngineConfig) -> None:
+    """A classifier fitted on other features than ``engine.survey_features`` is an error here,
+    not a shape mismatch deep in a worker."""
+    expected = survey_channels(engine)
+    if classifier.mean.shape[0] != expected:
+        raise ValueError(
+            f"the survey classifier reads {classifier.mean.shape[0]} features, but "
+            f"survey_features {engine.survey_features!r} gives {expected}: fit it with "
+            "plas.engine.survey.point_features under the same engine settings"
+        )
 
 
 def images_in_flight(device: str | torch.device) -> int:
@@ -196,14 +211,16 @@ def _segments_and_mask(
     min_size: int,
     engine: EngineConfig,
     survey_classifier: SurveyClassifier | None,
+    survey_source: FullResolutionFeatures | None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One member's connected segments [H, W] and mask [H, W] from its pixel labels [H * W]."""
     segments = connected_segments(
         member_labels.reshape(source.height, source.width), flat_points, min_size
     )
     classes = segment_classes(
-        segments, flat_points, point_classes, source, member, engine, survey_classifier
-    )
+        segments, flat_points, point_classes, source, member, engine, survey_classifier,
+        survey_source,
+    )  # fmt: skip
     return segments, classes[segments]
 
 
@@ -289,6 +306,10 @@ def _propagate_batch(
         source = FullResolutionFeatures(features[b], grid, height, width)
         labels = assign_pixels(source, centres[b], sigma_xy, sigma_t).cpu().numpy()  # [M, N]
         lap("assign")
+        own_source = None
+        if engine.unlabelled_rule == "survey":
+            own_source = survey_source(images[b], engine, device)
+            lap("survey features")
         member_mask = functools.partial(
             _segments_and_mask,
             flat_points=image_points.rows.astype(np.int64) * width + image_points.cols,
@@ -297,6 +318,7 @@ def _propagate_batch(
             min_size=min_size,
             engine=engine,
             survey_classifier=survey_classifier,
+            survey_source=own_source,
         )
         per_member = _map_members(member_mask, labels, members)
         segments = np.stack([segments for segments, _ in per_member])  # [M, H, W]

@@ -79,12 +79,14 @@ def segment_classes(
     member: MemberConfig,
     engine: EngineConfig,
     survey_classifier: SurveyClassifier | None = None,
+    survey_source: FullResolutionFeatures | None = None,
 ) -> np.ndarray:
     """Class of every segment, uint8 [S] (255 where no point exists in the image at all).
 
     Majority ties inside a segment go to the lowest class index. Segments without points follow
     ``engine.fallback_class`` when set, else ``engine.unlabelled_rule`` with the member's
-    bandwidths (see the module docstring).
+    bandwidths (see the module docstring). ``survey_source``: the features the survey classifier
+    reads, pooled per segment (:func:`plas.engine.survey.survey_source`; None: ``source``'s T).
     """
     flat = segments.ravel()
     count = int(flat.max()) + 1
@@ -131,6 +133,8 @@ def segment_classes(
         classes[~labelled] = _graph_classes(segments, labelled, classes, features, nearest)
         return classes
     assert survey_classifier is not None, "checked by plas.propagate"
+    if survey_source is not None:
+        means = segment_means(flat_segments, count, survey_source)
     evidence = _survey_evidence(
         distance,
         classes[labelled_ids.cpu().numpy()],
@@ -189,7 +193,7 @@ def _survey_evidence(
 
     p_image: the labelled segments' kernel weights exp(-d^2 / 2), summed per class and
     normalised, raised to ``survey_floor`` for classes the image's points never hit.
-    p_survey: the survey classifier on the segment's mean feature.
+    p_survey: the survey classifier on the segment's mean feature (T, or the survey source's).
     """
     num_classes = max(classifier.num_classes, int(labelled_classes.max()) + 1)
     exponent = -0.5 * distance.square()

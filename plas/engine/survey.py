@@ -22,7 +22,10 @@ from torch import nn
 
 from plas.config import EngineConfig
 from plas.engine.classifier import SurveyClassifier
+from plas.engine.context_features import CHANNELS as CONTEXT_CHANNELS
+from plas.engine.context_features import context_features
 from plas.engine.features import (
+    FullResolutionFeatures,
     encode,
     inference_encoder,
     processing_size,
@@ -42,8 +45,9 @@ def point_features(
     encoder: nn.Module,
     device: str | torch.device = "cpu",
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The engine's feature T at every point of every image, and the points' classes:
-    float32 [P, C_T] and int64 [P] (images one at a time, at the engine's processing size)."""
+    """The classifier's feature (``config.survey_features``: the engine's T, or
+    :func:`survey_source`'s) at every point of every image, and the points' classes:
+    float32 [P, C] and int64 [P] (images one at a time, at the engine's processing size)."""
     device = torch.device(device)
     fast = inference_encoder(encoder, config.precision, device)
     rows, classes = [], []
@@ -51,6 +55,11 @@ def point_features(
         if len(image_points) == 0:
             continue
         height, width = image.shape[:2]
+        own = survey_source(image, config, device)
+        if own is not None:
+            rows.append(features_at_points(own.features, own.grid, (height, width), image_points))
+            classes.append(image_points.classes.astype(np.int64))
+            continue
         proc_height, proc_width = processing_size(height, width, config.max_side)
         pixels = torch.from_numpy(np.stack([image])).to(device)  # a copy: images may be read-only
         pixels = resize_to_processing(pixels, (proc_height, proc_width))
@@ -58,10 +67,26 @@ def point_features(
         features = encode(pixels, grid, fast, config)[0]  # [n, C_T]
         rows.append(features_at_points(features, grid, (height, width), image_points))
         classes.append(image_points.classes.astype(np.int64))
-    channels = config.feature_channels - 5 if config.feature_mode == "ssn" else 3
     if not rows:
-        return np.zeros((0, channels), np.float32), np.zeros(0, np.int64)
+        return np.zeros((0, survey_channels(config)), np.float32), np.zeros(0, np.int64)
     return np.concatenate(rows).astype(np.float32), np.concatenate(classes)
+
+
+def survey_channels(config: EngineConfig) -> int:
+    """How many features the survey classifier of ``config`` reads."""
+    if config.survey_features == "imagenet":
+        return CONTEXT_CHANNELS
+    return config.feature_channels - 5 if config.feature_mode == "ssn" else 3
+
+
+def survey_source(
+    image: np.ndarray, config: EngineConfig, device: str | torch.device = "cpu"
+) -> FullResolutionFeatures | None:
+    """The features the classifier reads for one uint8 [H, W, 3] image when they are not the
+    engine's own T (``survey_features: imagenet``), else None (the engine's features serve)."""
+    if config.survey_features == "engine":
+        return None
+    return context_features(image, config.max_side, device)
 
 
 def features_at_points(

@@ -53,7 +53,7 @@ from plas.engine.auto.held_out import (
     split_classifiers,
 )
 from plas.engine.auto.record import AutoChoice
-from plas.engine.survey import MIN_POINTS
+from plas.engine.survey import MIN_POINTS, survey_source
 from plas.labels.points import Points
 from plas.metrics import confusion_matrix, scores
 from plas.seeds import derive_seed
@@ -90,7 +90,13 @@ def choose_settings(
         raise ValueError("auto needs sampled images with two points or more each")
     folds = hold_out_groups(points, image_ids, auto)
     sources = [full_resolution_features(image, config, encoder, device) for image in images]
-    classifiers = split_classifiers(sources, points, folds, config, num_classes, classifier_points)
+    survey_sources = [
+        survey_source(image, config.engine, device) if "survey" in auto.rules else None
+        for image in images
+    ]
+    classifiers = split_classifiers(
+        sources, points, folds, config, num_classes, classifier_points, survey_sources
+    )
     candidates = candidates_of(auto, survey=classifiers is not None)
     if not candidates:
         raise ValueError("no candidate left: 'survey' alone needs points of two classes")
@@ -98,8 +104,9 @@ def choose_settings(
     default = default if default in candidates else candidates[0]
     truth = [p.classes for p in points]
     predicted = out_of_fold(
-        images, points, folds, candidates, config, encoder, device, sources, classifiers
-    )
+        images, points, folds, candidates, config, encoder, device, sources, classifiers,
+        survey_sources,
+    )  # fmt: skip
     winner, scored = pick(predicted, truth, default, auto.switch_margin, num_classes)
     nested = nested_choices(predicted, truth, default, auto.switch_margin, num_classes)
     estimate = estimate_accuracy(

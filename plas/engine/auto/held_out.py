@@ -77,20 +77,24 @@ def split_classifiers(
     config: PropagationConfig,
     num_classes: int,
     classifier_points: tuple[np.ndarray, np.ndarray] | None,
+    survey_sources: Sequence[FullResolutionFeatures | None] | None = None,
 ) -> dict[int, SurveyClassifier] | None:
     """The ``survey`` candidate's classifier per held-out group (``groups``: a group per point of
     each image), fitted on the sampled images' points outside that group and
     ``classifier_points`` (never on the points it is scored on); None when ``survey`` is not a
-    candidate or some group's remaining points hold one class. Public because
-    ``bench/auto_estimate.py`` records the same held-out predictions as auto."""
+    candidate or some group's remaining points hold one class. ``survey_sources``: per image,
+    the classifier's own features where they are not ``sources``' T
+    (:func:`plas.engine.survey.survey_source`). Public because ``bench/auto_estimate.py``
+    records the same held-out predictions as auto."""
     if "survey" not in config.auto.rules:
         return None
     # The sampled images' features, already computed for the rules: a second encoder pass
     # per image gave the same rows.
+    readers = _survey_readers(sources, survey_sources)
     features = np.concatenate(
         [
             features_at_points(source.features, source.grid, (source.height, source.width), p)
-            for source, p in zip(sources, points, strict=True)
+            for source, p in zip(readers, points, strict=True)
         ]
     ).astype(np.float32)
     classes = np.concatenate([p.classes.astype(np.int64) for p in points])
@@ -113,6 +117,16 @@ def split_classifiers(
     return found
 
 
+def _survey_readers(
+    sources: Sequence[FullResolutionFeatures],
+    survey_sources: Sequence[FullResolutionFeatures | None] | None,
+) -> list[FullResolutionFeatures]:
+    """Per image, the features the survey classifier reads: its own where given, else T."""
+    if survey_sources is None:
+        return list(sources)
+    return [s if own is None else own for s, own in zip(sources, survey_sources, strict=True)]
+
+
 def out_of_fold(
     images: Sequence[np.ndarray],
     points: Sequence[Points],
@@ -123,10 +137,12 @@ def out_of_fold(
     device: str | torch.device,
     sources: Sequence[FullResolutionFeatures],
     classifiers: dict[int, SurveyClassifier] | None,
+    survey_sources: Sequence[FullResolutionFeatures | None] | None = None,
 ) -> dict[Candidate, list[np.ndarray]]:
     """Each candidate's class at every point of every image [P_i], predicted with the point's
     group held out and the image's other points given: one propagation per image, group and
-    conflict factor, which every rule of that factor re-labels. Public because
+    conflict factor, which every rule of that factor re-labels (``survey_sources``: as
+    :func:`split_classifiers`'). Public because
     ``bench/auto_estimate.py`` records the same held-out predictions as auto."""
     predicted = {c: [np.zeros(len(p), np.int64) for p in points] for c in candidates}
     factors = dict.fromkeys(c.conflict_factor for c in candidates)
@@ -139,8 +155,9 @@ def out_of_fold(
             for factor in factors:
                 same = [c for c in candidates if c.conflict_factor == factor]
                 found = _held_out_predictions(
-                    image, given, out, same, config, encoder, device, classifier, sources[i]
-                )
+                    image, given, out, same, config, encoder, device, classifier, sources[i],
+                    None if survey_sources is None else survey_sources[i],
+                )  # fmt: skip
                 for candidate, values in found.items():
                     predicted[candidate][i][held] = values
     return predicted
@@ -156,10 +173,13 @@ def _held_out_predictions(
     device: str | torch.device,
     classifier: SurveyClassifier | None,
     source: FullResolutionFeatures,
+    survey_source: FullResolutionFeatures | None,
 ) -> dict[Candidate, np.ndarray]:
     """Each candidate's class at the ``held`` points [P], from :func:`candidate_masks` of
     ``given``."""
-    masks = candidate_masks(image, given, candidates, config, encoder, device, classifier, source)
+    masks = candidate_masks(
+        image, given, candidates, config, encoder, device, classifier, source, survey_source
+    )
     return {candidate: mask[held.rows, held.cols] for candidate, mask in masks.items()}
 
 
@@ -172,10 +192,12 @@ def candidate_masks(
     device: str | torch.device,
     classifier: SurveyClassifier | None,
     source: FullResolutionFeatures,
+    survey_source: FullResolutionFeatures | None = None,
 ) -> dict[Candidate, np.ndarray]:
     """Each candidate's voted mask [H, W] from one propagation of ``given`` (candidates of one
     conflict factor): every rule re-labels the same segments, reading the image's features
-    ``source`` (:func:`full_resolution_features`, computed once per image)."""
+    ``source`` (:func:`full_resolution_features`, computed once per image; ``survey_source``:
+    the survey classifier's own, :func:`plas.engine.survey.survey_source`)."""
     factor_config = Candidate("similarity", candidates[0].conflict_factor).apply(config)
     result = propagate(image, given, factor_config, device=device, encoder=encoder)
     members = factor_config.active_members
@@ -184,9 +206,9 @@ def candidate_masks(
     for candidate in candidates:
         engine = factor_config.engine.model_copy(update={"unlabelled_rule": candidate.rule})
         member_masks = np.stack([
-            segment_classes(segments, flat, given.classes, source, member, engine, classifier)[
-                segments
-            ]
+            segment_classes(
+                segments, flat, given.classes, source, member, engine, classifier, survey_source
+            )[segments]
             for segments, member in zip(result.segments, members, strict=True)
         ])  # fmt: skip
         masks[candidate], _ = vote(member_masks, config.tie_break)
