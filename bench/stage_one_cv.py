@@ -68,6 +68,7 @@ from plas.engine.survey import (
     features_at_points,
     fit_survey_classifier,
     point_features,
+    survey_regularisation,
     survey_source,
 )
 from plas.images import read_image
@@ -86,6 +87,15 @@ RULES = {
     "graph": {"unlabelled_rule": "graph"},
     "survey": {"unlabelled_rule": "survey"},
     "survey-imagenet": {"unlabelled_rule": "survey", "survey_features": "imagenet"},
+    # the ImageNet classifier is stronger than the one survey_weight was set for: heavier too
+    **{
+        f"survey-imagenet w={w:g}": {
+            "unlabelled_rule": "survey",
+            "survey_features": "imagenet",
+            "survey_weight": w,
+        }
+        for w in (1.0, 2.0)
+    },
 }
 RAREST = 2  # classes in the rare-class table
 
@@ -251,8 +261,11 @@ def _survey_classifiers(tiles, count, draws, engine, encoder, num_classes):
             labels[draw].append(points.classes.astype(np.int64))
     return {
         draw: fit_survey_classifier(
-            np.concatenate(rows[draw]), np.concatenate(labels[draw]), num_classes
-        )
+            np.concatenate(rows[draw]),
+            np.concatenate(labels[draw]),
+            num_classes,
+            survey_regularisation(engine),
+        )  # fmt: skip
         for draw in range(draws)
     }
 
@@ -724,7 +737,10 @@ def moorea_table(images: Sequence[PointImage], num_classes: int, splits: int, me
                     [item.image for item in images], [p for p, _ in halves],
                     engine.model_copy(update=MOOREA_ENGINE[method]), encoder,
                 )  # fmt: skip
-                classifier = fit_survey_classifier(rows, labels, num_classes)
+                classifier = fit_survey_classifier(
+                    rows, labels, num_classes,
+                    survey_regularisation(engine.model_copy(update=MOOREA_ENGINE[method])),
+                )  # fmt: skip
             matrix = np.zeros((num_classes, num_classes + 1), np.int64)
             for item, (given, held_out) in zip(images, halves, strict=True):
                 if chosen is None:

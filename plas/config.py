@@ -113,6 +113,12 @@ class EngineConfig(Strict):
         "pooled per segment for scoring: 'engine', the engine's own feature T; 'imagenet', "
         "ImageNet EfficientNet-Lite0 stages at strides 8-32 (plas.engine.context_features)",
     )
+    survey_regularisation: float | None = Field(
+        None,
+        gt=0,
+        description="'survey' rule: the classifier's inverse L2 strength (scikit-learn's C); "
+        "None: by survey_features, plas.engine.survey.REGULARISATION",
+    )
     max_side: int | None = Field(
         None, ge=16, description="optimise on an image downscaled to this longest side"
     )

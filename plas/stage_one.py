@@ -235,7 +235,7 @@ def fit_jobs_classifier(
 ) -> SurveyClassifier:
     """The survey classifier of the ``survey`` unlabelled rule, fitted on every point of every
     readable job (unreadable images are left to :func:`propagate_jobs` to quarantine)."""
-    from plas.engine.survey import fit_survey_classifier, point_features
+    from plas.engine.survey import fit_survey_classifier, point_features, survey_regularisation
     from plas.images import ImageError, read_image
 
     features, classes = [], []
@@ -251,7 +251,12 @@ def fit_jobs_classifier(
         classes.append(labels)
     if not features:
         raise ValueError("no readable image with points to fit the survey classifier on")
-    return fit_survey_classifier(np.concatenate(features), np.concatenate(classes), num_classes)
+    return fit_survey_classifier(
+        np.concatenate(features),
+        np.concatenate(classes),
+        num_classes,
+        survey_regularisation(config.engine),
+    )
 
 
 def choose_jobs_settings(

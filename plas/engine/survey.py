@@ -1,5 +1,6 @@
-"""Survey-level evidence for the ``survey`` unlabelled rule: a light classifier over the engine's
-own pixel features, fitted once on every labelled point of a survey.
+"""Survey-level evidence for the ``survey`` unlabelled rule: a light classifier over pixel
+features (the engine's own T, or with ``survey_features: imagenet`` ImageNet EfficientNet-Lite0
+stages, :mod:`plas.engine.context_features`), fitted once on every labelled point of a survey.
 
 At 10 points per image most images miss some of their classes, so a segment of a class that no
 point of its image hit can only be named from other images. CoralNet classifies points this way
@@ -36,6 +37,10 @@ from plas.engine.grid import Grid, grid_for
 from plas.labels.points import Points
 
 MIN_POINTS = 2  # a classifier needs at least two labelled points of two classes
+# C per survey_features when survey_regularisation is None. The 472 ImageNet features overfit a
+# few hundred points at C = 1: on EilatMixx photo folds (fit on two folds' points, scored on the
+# third's) C = 0.01 scores best; see plas.engine.context_features.
+REGULARISATION = {"engine": 1.0, "imagenet": 0.01}
 
 
 def point_features(
@@ -77,6 +82,13 @@ def survey_channels(config: EngineConfig) -> int:
     if config.survey_features == "imagenet":
         return CONTEXT_CHANNELS
     return config.feature_channels - 5 if config.feature_mode == "ssn" else 3
+
+
+def survey_regularisation(config: EngineConfig) -> float:
+    """The classifier's C under ``config`` (:data:`REGULARISATION` unless set)."""
+    if config.survey_regularisation is not None:
+        return config.survey_regularisation
+    return REGULARISATION[config.survey_features]
 
 
 def survey_source(

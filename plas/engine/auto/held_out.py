@@ -31,7 +31,7 @@ from plas.engine.features import (
 from plas.engine.grid import grid_for
 from plas.engine.pipeline import propagate
 from plas.engine.propagate import segment_classes
-from plas.engine.survey import features_at_points, fit_survey_classifier
+from plas.engine.survey import features_at_points, fit_survey_classifier, survey_regularisation
 from plas.labels.points import Points
 from plas.seeds import derive_seed
 
@@ -111,6 +111,7 @@ def split_classifiers(
                 np.concatenate([features[keep], extra_features]),
                 np.concatenate([classes[keep], extra_classes]),
                 num_classes,
+                survey_regularisation(config.engine),
             )
         except ValueError:
             return None
