@@ -89,9 +89,9 @@ def test_auto_reads_only_the_survey_images_and_points_never_a_dense_mask(survey,
     fitted: list[int] = []
     fit = held_out_module.fit_survey_classifier
 
-    def spy_fit(features, classes, num_classes):
+    def spy_fit(features, classes, num_classes, *options):
         fitted.append(classes.size)
-        return fit(features, classes, num_classes)
+        return fit(features, classes, num_classes, *options)
 
     monkeypatch.setattr(held_out_module, "fit_survey_classifier", spy_fit)
 
