@@ -37,9 +37,10 @@ from plas.engine.grid import Grid, grid_for
 from plas.labels.points import Points
 
 MIN_POINTS = 2  # a classifier needs at least two labelled points of two classes
-# C per survey_features when survey_regularisation is None. The 472 ImageNet features overfit a
-# few hundred points at C = 1: on EilatMixx photo folds (fit on two folds' points, scored on the
-# third's) C = 0.01 scores best; see plas.engine.context_features.
+# C per survey_features when survey_regularisation is None. The 472 ImageNet features overfit
+# at C = 1: held-out point accuracy of the classifier alone, Moorea (given halves -> held-out
+# halves) 71.0 / 74.0 / 75.2 at C = 1 / 0.1 / 0.01, EilatMixx at 10 points (two photo folds ->
+# the third) 38.5 / 39.1 / 40.8; not yet checked on the Stage One CV table.
 REGULARISATION = {"engine": 1.0, "imagenet": 0.01}
 
 
