@@ -213,12 +213,8 @@ def run_plas(
                 ]  # fmt: skip
                 if not todo:
                     continue
-                features = pixel_features(tile.image, encoder, engine, "cpu")  # [C_T, H, W]
-                height, width = tile.mask.shape
-                source = FullResolutionFeatures(
-                    features.reshape(features.shape[0], -1).T.contiguous(),
-                    grid_for(height, width, engine.num_superpixels), height, width,
-                )  # fmt: skip
+                width = tile.mask.shape[1]
+                source = _engine_source(tile, encoder, engine)
                 context = context_features(tile.image, engine.max_side)
                 for draw in todo:
                     points = draw_points(tile, count, draw)
@@ -241,23 +237,28 @@ def run_plas(
             log(f"plas factor {factor:g} @ {count}: {time.perf_counter() - started:.0f} s")
 
 
+def _engine_source(tile, encoder, engine) -> FullResolutionFeatures:
+    """The engine's feature T of every pixel of the tile, as the rules read it."""
+    features = pixel_features(tile.image, encoder, engine, "cpu")  # [C_T, H, W]
+    height, width = tile.mask.shape
+    return FullResolutionFeatures(
+        features.reshape(features.shape[0], -1).T.contiguous(),
+        grid_for(height, width, engine.num_superpixels), height, width,
+    )  # fmt: skip
+
+
 def _survey_classifiers(tiles, count, draws, engine, encoder, num_classes):
     """Per draw, the survey classifier fitted on every tile's drawn points (the survey's input),
     on ``engine.survey_features``."""
     rows: dict[int, list[np.ndarray]] = defaultdict(list)
     labels: dict[int, list[np.ndarray]] = defaultdict(list)
     for tile in tiles:
-        own = survey_source(tile.image, engine)
-        if own is None:
-            features = pixel_features(tile.image, encoder, engine, "cpu")  # [C_T, H, W]
+        reader = survey_source(tile.image, engine) or _engine_source(tile, encoder, engine)
         for draw in range(draws):
             points = draw_points(tile, count, draw)
-            if own is None:
-                rows[draw].append(features[:, points.rows, points.cols].T.numpy())
-            else:
-                rows[draw].append(
-                    features_at_points(own.features, own.grid, tile.mask.shape, points)
-                )
+            rows[draw].append(
+                features_at_points(reader.features, reader.grid, tile.mask.shape, points)
+            )
             labels[draw].append(points.classes.astype(np.int64))
     return {
         draw: fit_survey_classifier(
@@ -725,22 +726,14 @@ def moorea_table(images: Sequence[PointImage], num_classes: int, splits: int, me
                     images, [given for given, _ in halves], num_classes, encoder
                 )
                 notes.append(note)
-            if method == "plas survey":
-                features = [pixel_features(item.image, encoder, engine, "cpu") for item in images]
-                rows = np.concatenate(
-                    [f[:, p.rows, p.cols].T.numpy() for f, (p, _) in zip(features, halves)]
-                )
-                labels = np.concatenate([p.classes for p, _ in halves]).astype(np.int64)
-                classifier = fit_survey_classifier(rows, labels, num_classes)
-            if method == "plas survey imagenet":
+            if method in ("plas survey", "plas survey imagenet"):
+                survey_engine = engine.model_copy(update=MOOREA_ENGINE[method])
                 rows, labels = point_features(
-                    [item.image for item in images], [p for p, _ in halves],
-                    engine.model_copy(update=MOOREA_ENGINE[method]), encoder,
-                )  # fmt: skip
+                    [item.image for item in images], [p for p, _ in halves], survey_engine, encoder
+                )
                 classifier = fit_survey_classifier(
-                    rows, labels, num_classes,
-                    survey_regularisation(engine.model_copy(update=MOOREA_ENGINE[method])),
-                )  # fmt: skip
+                    rows, labels, num_classes, survey_regularisation(survey_engine)
+                )
             matrix = np.zeros((num_classes, num_classes + 1), np.int64)
             for item, (given, held_out) in zip(images, halves, strict=True):
                 if chosen is None:
