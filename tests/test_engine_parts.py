@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from skimage.color import rgb2lab
 
 from plas.config import PAPER_ENSEMBLE, EngineConfig, MemberConfig
+from plas.engine import propagate as propagate_module
 from plas.engine.assign import CANDIDATES, assign_pixels, connected_segments
 from plas.engine.classifier import SurveyClassifier
 from plas.engine.ensemble import vote
@@ -24,7 +25,12 @@ from plas.engine.features import (
 )
 from plas.engine.grid import grid_for
 from plas.engine.pipeline import cuda_precision
-from plas.engine.propagate import segment_centroids, segment_classes, segment_means
+from plas.engine.propagate import (
+    member_segment_means,
+    segment_centroids,
+    segment_classes,
+    segment_means,
+)
 from plas.engine.superpixels import (
     PointFeatures,
     feature_scale,
@@ -318,6 +324,23 @@ def test_segment_means_at_full_and_processing_resolution():
     nearest = low.view(6, 8, 3).repeat_interleave(2, 0).repeat_interleave(2, 1).reshape(-1, 3)
     for s in range(4):
         torch.testing.assert_close(up[s], nearest[segments == s].mean(0))
+
+
+def test_member_means_summed_in_bands_are_each_members_means(monkeypatch):
+    # Five pixels a band, so the 48-pixel image takes ten bands that both members add.
+    monkeypatch.setattr(propagate_module, "BAND_BYTES", 5 * 3 * 4)
+    low = torch.rand(6 * 8, 3)
+    source = FullResolutionFeatures(low, grid_for(6, 8, 4), 6, 8)
+    counts = (4, 7)
+    members = [torch.randint(0, count, (6 * 8,)) for count in counts]
+    for segments, count, means in zip(
+        members, counts, member_segment_means(members, counts, source), strict=True
+    ):
+        expected = [
+            low[segments == s].mean(0) if (segments == s).any() else torch.zeros(3)
+            for s in range(count)
+        ]
+        torch.testing.assert_close(means, torch.stack(expected))
 
 
 def test_segment_centroids_are_mean_positions_in_cell_units():

@@ -9,11 +9,11 @@ batch, and two images of one batch never share a pixel sequence.
 from __future__ import annotations
 
 import contextlib
-import functools
 import time
 from collections import defaultdict
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -36,7 +36,7 @@ from plas.engine.features import (
     scaled_point_index,
 )
 from plas.engine.grid import grid_for
-from plas.engine.propagate import segment_classes
+from plas.engine.propagate import member_segment_means, segment_classes
 from plas.engine.result import PropagationResult
 from plas.engine.superpixels import PointFeatures, optimise_centres
 from plas.engine.survey import survey_channels, survey_source
@@ -201,9 +201,13 @@ def _validate(index: int, image: object, points: object) -> None:
             )
 
 
-def _segments_and_mask(
-    member_labels: np.ndarray,
-    member: MemberConfig,
+Value = TypeVar("Value")
+Output = TypeVar("Output")
+
+
+def _member_masks(
+    labels: np.ndarray,
+    members: tuple[MemberConfig, ...],
     *,
     flat_points: np.ndarray,
     point_classes: np.ndarray,
@@ -213,31 +217,49 @@ def _segments_and_mask(
     survey_classifier: SurveyClassifier | None,
     survey_source: FullResolutionFeatures | None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One member's connected segments [H, W] and mask [H, W] from its pixel labels [H * W]."""
-    segments = connected_segments(
-        member_labels.reshape(source.height, source.width), flat_points, min_size
+    """Every member's connected segments and mask, int32 and uint8 [M, H, W], from its pixel
+    labels ``[M, H * W]``: the segments member by member, then every member's segment means in
+    one pass over the features (:func:`member_segment_means`), then each member's classes."""
+    shape = (source.height, source.width)
+    segments = _map_members(
+        lambda member_labels, _: connected_segments(
+            member_labels.reshape(shape), flat_points, min_size
+        ),
+        list(labels),
+        members,
     )
-    classes = segment_classes(
-        segments, flat_points, point_classes, source, member, engine, survey_classifier,
-        survey_source,
-    )  # fmt: skip
-    return segments, classes[segments]
+    means: list[torch.Tensor | None] = [None] * len(members)
+    if engine.fallback_class is None and flat_points.size:
+        device = source.features.device
+        flat = [torch.from_numpy(s.ravel().astype(np.int64)).to(device) for s in segments]
+        means = list(member_segment_means(flat, [int(s.max()) + 1 for s in segments], source))
+
+    def mask_of(member_index: int, member: MemberConfig) -> np.ndarray:
+        member_segments = segments[member_index]
+        classes = segment_classes(
+            member_segments, flat_points, point_classes, source, member, engine,
+            survey_classifier, survey_source, means[member_index],
+        )  # fmt: skip
+        return classes[member_segments]
+
+    masks = _map_members(mask_of, list(range(len(members))), members)
+    return np.stack(segments), np.stack(masks)
 
 
 def _map_members(
-    function: Callable[[np.ndarray, MemberConfig], tuple[np.ndarray, np.ndarray]],
-    labels: np.ndarray,
+    function: Callable[[Value, MemberConfig], Output],
+    values: list[Value],
     members: tuple[MemberConfig, ...],
-) -> list[tuple[np.ndarray, np.ndarray]]:
-    """``function(labels[m], members[m])`` for every member, on up to torch's thread count of
+) -> list[Output]:
+    """``function(values[m], members[m])`` for every member, on up to torch's thread count of
     threads: segments and their classes are single-threaded NumPy and SciPy work that releases
     the GIL, so members overlap on the cores the GEMMs use (each pool thread runs torch on one
     thread of its own)."""
     workers = min(len(members), torch.get_num_threads())
     if workers <= 1:
-        return [function(m, member) for m, member in zip(labels, members, strict=True)]
+        return [function(value, member) for value, member in zip(values, members, strict=True)]
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(function, labels, members))
+        return list(pool.map(function, values, members))
 
 
 @contextlib.contextmanager
@@ -310,8 +332,9 @@ def _propagate_batch(
         if engine.unlabelled_rule == "survey":
             own_source = survey_source(images[b], engine, device)
             lap("survey features")
-        member_mask = functools.partial(
-            _segments_and_mask,
+        segments, masks = _member_masks(
+            labels,
+            members,
             flat_points=image_points.rows.astype(np.int64) * width + image_points.cols,
             point_classes=image_points.classes,
             source=source,
@@ -320,9 +343,6 @@ def _propagate_batch(
             survey_classifier=survey_classifier,
             survey_source=own_source,
         )
-        per_member = _map_members(member_mask, labels, members)
-        segments = np.stack([segments for segments, _ in per_member])  # [M, H, W]
-        masks = np.stack([mask for _, mask in per_member])  # [M, H, W]
         lap("propagate")
         mask, agreement = vote(masks, config.tie_break)
         if len(image_points) == 0:

@@ -19,6 +19,8 @@ takes a class by ``EngineConfig.unlabelled_rule``, or the configured fallback cl
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 from scipy.sparse import coo_matrix
@@ -30,6 +32,8 @@ from plas.engine.classifier import SurveyClassifier
 from plas.engine.features import FullResolutionFeatures
 from plas.labels import IGNORE
 
+BAND_BYTES = 1 << 20  # features added per band: they stay in L2 while every member reads them
+
 
 def segment_means(
     segments: torch.Tensor, count: int, source: FullResolutionFeatures
@@ -40,18 +44,41 @@ def segment_means(
     processing-resolution pixel (exact means would upsample every feature again, per member,
     only to choose which labelled segment is most similar).
     """
+    return member_segment_means([segments], [count], source)[0]
+
+
+def member_segment_means(
+    segments: Sequence[torch.Tensor], counts: Sequence[int], source: FullResolutionFeatures
+) -> list[torch.Tensor]:
+    """:func:`segment_means` of each member's segments of one image, reading the features once.
+
+    At full resolution on a CPU the sums run a band of pixels at a time, every member adding the
+    band while it is in cache: the same sums in the same order as one pass per member, which
+    read the [H * W, C_T] table once per member (three members at 690x460, one thread of an
+    Intel Xeon Ice Lake: 33 ms against 46).
+    """
     features = source.features  # [n, C_T] at the processing resolution
+    channels, device = features.shape[1], features.device
+    sums = [torch.zeros(count, channels, device=device) for count in counts]
     if source.same_size:
-        sums = torch.zeros(count, features.shape[1], device=features.device)
-        sums.index_add_(0, segments, features)
+        band = max(1, BAND_BYTES // features[:1].nbytes) if device.type == "cpu" else len(features)
+        for start in range(0, features.shape[0], band):
+            rows = features[start : start + band]
+            for total, member in zip(sums, segments, strict=True):
+                total.index_add_(0, member[start : start + band], rows)
     else:
         nearest = (source.nearest_rows[:, None] * source.grid.width + source.nearest_cols).ravel()
-        pairs, repeats = torch.unique(segments * features.shape[0] + nearest, return_counts=True)
-        rows = features[pairs % features.shape[0]] * repeats[:, None]
-        sums = torch.zeros(count, features.shape[1], device=features.device)
-        sums.index_add_(0, pairs // features.shape[0], rows)
-    sizes = torch.bincount(segments, minlength=count).clamp_min(1)
-    return sums / sizes[:, None]
+        for total, member in zip(sums, segments, strict=True):
+            pairs, repeats = torch.unique(member * features.shape[0] + nearest, return_counts=True)
+            total.index_add_(
+                0,
+                pairs // features.shape[0],
+                features[pairs % features.shape[0]] * repeats[:, None],
+            )
+    return [
+        total / torch.bincount(member, minlength=count).clamp_min(1)[:, None]
+        for total, member, count in zip(sums, segments, counts, strict=True)
+    ]
 
 
 def segment_centroids(
@@ -80,6 +107,7 @@ def segment_classes(
     engine: EngineConfig,
     survey_classifier: SurveyClassifier | None = None,
     survey_source: FullResolutionFeatures | None = None,
+    means: torch.Tensor | None = None,
 ) -> np.ndarray:
     """Class of every segment, uint8 [S] (255 where no point exists in the image at all).
 
@@ -87,6 +115,8 @@ def segment_classes(
     ``engine.fallback_class`` when set, else ``engine.unlabelled_rule`` with the member's
     bandwidths (see the module docstring). ``survey_source``: the features the survey classifier
     reads, pooled per segment (:func:`plas.engine.survey.survey_source`; None: ``source``'s T).
+    ``means``: :func:`segment_means` of ``segments`` when the caller has them (the pipeline
+    computes every member's at once, :func:`member_segment_means`).
     """
     flat = segments.ravel()
     count = int(flat.max()) + 1
@@ -108,7 +138,8 @@ def segment_classes(
         return classes
     device = source.features.device
     flat_segments = torch.from_numpy(flat.astype(np.int64)).to(device)
-    means = segment_means(flat_segments, count, source)  # [S, C_T]
+    if means is None:
+        means = segment_means(flat_segments, count, source)  # [S, C_T]
     labelled_ids = torch.from_numpy(np.flatnonzero(labelled)).to(device)
     unlabelled_ids = torch.from_numpy(np.flatnonzero(~labelled)).to(device)
     if engine.unlabelled_rule == "features":
