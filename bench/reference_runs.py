@@ -12,7 +12,9 @@ imports, so start-up is not counted:
   ``torchmetrics`` import are stood in for by small modules placed on its path.
 - ``--compare REV`` runs ``plas.propagate`` from a ``git worktree`` of REV (imported ahead of
   the installed package) and returns its masks, so the table can show pixel agreement, and its
-  encoder share.
+  encoder share. This checkout's code runs the same way, and the two take turns on rounds of
+  the tiles (:func:`alternated`): a VM's speed drifts by up to 40 % within a bench here, and
+  two codes timed one after the other would carry that drift into their ratio.
 """
 
 from __future__ import annotations
@@ -26,7 +28,9 @@ import sys
 import tempfile
 import textwrap
 import time
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +72,7 @@ class ReferenceRun:
     minor_faults_per_image: float
     masks: list[np.ndarray]
     encoder_share: float | None = None  # features phase / engine total; this project's code only
+    engine_seconds: float = 0.0  # the engine's own total over the tiles (weights the share)
 
 
 def encoder_share(results) -> float:
@@ -99,30 +104,64 @@ def run_official(checkout: Path, tiles: Path, limit: int) -> ReferenceRun:
     return _child("official", [str(checkout), str(tiles), str(work), str(limit)], work)
 
 
-def run_revision(revision: str, tiles: Path, methods: list[str], batch: int) -> list[ReferenceRun]:
-    """``plas.propagate`` of ``revision`` on every tile, one run per method."""
-    work = Path(tempfile.mkdtemp(prefix="plas-compare-"))
-    tree = work / "tree"
+@contextmanager
+def revision_tree(revision: str) -> Iterator[Path]:
+    """A detached git worktree of ``revision``, removed afterwards."""
+    tree = Path(tempfile.mkdtemp(prefix="plas-compare-")) / "tree"
     subprocess.run(
         ["git", "-C", str(REPO), "worktree", "add", "--detach", str(tree), revision],
         check=True,
         capture_output=True,
     )
     try:
-        return [
-            _child(
-                f"{method} at {revision}",
-                ["revision", str(tree), str(tiles), method, str(batch)],
-                work,
-            )
-            for method in methods
-        ]
+        yield tree
     finally:
         subprocess.run(
             ["git", "-C", str(REPO), "worktree", "remove", "--force", str(tree)],
             check=False,
             capture_output=True,
         )
+
+
+def run_code(tree: Path, label: str, tiles: Path, method: str, batch: int) -> ReferenceRun:
+    """``plas.propagate`` of the code in ``tree`` (a worktree, or :data:`REPO`) on ``tiles``."""
+    work = Path(tempfile.mkdtemp(prefix="plas-run-"))
+    return _child(label, ["revision", str(tree), str(tiles), method, str(batch)], work)
+
+
+def alternated(
+    runs: Sequence[Callable[[Path], ReferenceRun]], rounds: Sequence[Path]
+) -> list[ReferenceRun]:
+    """Every run on every round's tiles, the runs taking turns round by round, so that a drift
+    in the machine's speed slows each alike; each run's rounds joined in tile order."""
+    parts: list[list[ReferenceRun]] = [[] for _ in runs]
+    for tiles in rounds:
+        for part, run in zip(parts, runs, strict=True):
+            part.append(run(tiles))
+    return [_joined(part) for part in parts]
+
+
+def _joined(parts: list[ReferenceRun]) -> ReferenceRun:
+    """One run from its rounds: per-image figures weighted by each round's images, the encoder
+    share by each round's engine seconds."""
+    images = np.array([len(part.masks) for part in parts], dtype=float)
+
+    def mean(field: str) -> float:
+        return float(np.average([getattr(part, field) for part in parts], weights=images))
+
+    engine = [part.engine_seconds for part in parts]
+    shares = [part.encoder_share for part in parts]
+    share = None if None in shares else float(np.average(shares, weights=engine))
+    return replace(
+        parts[0],
+        seconds_per_image=mean("seconds_per_image"),
+        cpu_seconds_per_image=mean("cpu_seconds_per_image"),
+        system_seconds_per_image=mean("system_seconds_per_image"),
+        minor_faults_per_image=mean("minor_faults_per_image"),
+        masks=[mask for part in parts for mask in part.masks],
+        encoder_share=share,
+        engine_seconds=sum(engine),
+    )
 
 
 def _child(label: str, arguments: list[str], work: Path) -> ReferenceRun:
@@ -236,7 +275,10 @@ def _revision_child(tree: str, tiles_dir: str, method: str, batch: str, report: 
     for name, result in zip(names, results):
         masks.append(str(out / f"{Path(name).stem}.png"))
         Image.fromarray(result.mask).save(masks[-1])
-    measured = meter.report(len(names), method, masks, encoder_share=encoder_share(results))
+    engine = sum(result.timings["total"] for result in results)
+    measured = meter.report(
+        len(names), method, masks, encoder_share=encoder_share(results), engine_seconds=engine
+    )
     Path(report).write_text(json.dumps(measured))
 
 

@@ -13,8 +13,10 @@ warm-up image runs first, neither timed (as a long-running worker would).
     python bench/stage_one.py --full-res --methods single,ensemble
     python bench/stage_one.py --methods single,ensemble --compare HEAD --official DIR
 
-``--compare REV`` runs the same methods from a git worktree of REV on the same tiles in the same
-run, and the table adds each one's pixel agreement with today's masks; ``--official DIR`` runs a
+``--compare REV`` runs the single and ensemble methods of this checkout and of a git worktree of
+REV, each in a child process, taking turns on ``--rounds`` rounds of the tiles (so a drift in
+the machine's speed slows both alike), and the table adds REV's pixel agreement with today's
+masks; ``--official DIR`` runs a
 checkout of the authors' code (sgraine/point-label-aware-superpixels) on the first
 ``--official-tiles`` tiles (see ``bench/reference_runs.py``). Every row also gives system seconds
 and minor page faults per image (getrusage, the numbers ``/usr/bin/time -v`` prints) and, for
@@ -24,6 +26,7 @@ this code, the encoder's share of the engine time. The first line names the CPU.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import resource
@@ -50,9 +53,11 @@ from plas.metrics import pooled_confusion, scores
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reference_runs import (  # noqa: E402
     ReferenceRun,
+    alternated,
     encoder_share,
+    revision_tree,
+    run_code,
     run_official,
-    run_revision,
     write_tiles,
 )
 
@@ -215,6 +220,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--threads", type=int, help="torch CPU threads (default: torch's choice, one per core)"
     )
     parser.add_argument("--compare", metavar="REV", help="also run this git revision's code")
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=4,
+        help="--compare: rounds of tiles the two codes alternate on",
+    )
     parser.add_argument("--official", type=Path, metavar="DIR", help="the authors' checkout")
     parser.add_argument("--official-tiles", type=int, default=3, help="tiles for --official")
     args = parser.parse_args(argv)
@@ -248,7 +259,6 @@ def main(argv: list[str] | None = None) -> int:
         f"{'faults/image':>12} {'encoder %':>9} {'agree %':>7} {'PA':>6} {'mPA':>6} {'mIoU':>6}"
     )
     print(header)
-    current: dict[str, list[np.ndarray]] = {}
 
     def row(label, count, measured, pooled, reference=None):
         result = scores(pooled)
@@ -263,26 +273,48 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     methods = args.methods.split(",")
+    compared = [m for m in methods if m in ("single", "ensemble")] if args.compare else []
     for key in methods:
+        if key in compared:
+            continue
         method = METHODS[key]
         measured = run_method(method.config(args), tiles, args.device, args.batch)
-        current[key] = measured.masks
         pooled = tiles_confusion(measured.masks, tiles, len(labelset))
         row(method.label.format(max_side=args.max_side), len(tiles), measured, pooled)
-    if args.compare or args.official:
-        folder = write_tiles(
-            Path(tempfile.mkdtemp(prefix="plas-bench-tiles-")),
-            [t.name for t in tiles], [t.image for t in tiles],
-            [t.mask for t in tiles], [t.points for t in tiles],
+    folders = Path(tempfile.mkdtemp(prefix="plas-bench-tiles-"))
+
+    def tile_folder(name: str, chosen: list[Tile]) -> Path:
+        return write_tiles(
+            folders / name, [t.name for t in chosen], [t.image for t in chosen],
+            [t.mask for t in chosen], [t.points for t in chosen],
         )  # fmt: skip
-    if args.compare:
-        plain = [m for m in methods if m in ("single", "ensemble")]
-        for key, run in zip(plain, run_revision(args.compare, folder, plain, args.batch)):
-            pooled = tiles_confusion(run.masks, tiles, len(labelset))
-            row(f"{METHODS[key].label} at {args.compare}", len(tiles), _measured(run), pooled,
-                current[key])  # fmt: skip
+
+    if compared:
+        rounds = [
+            tile_folder(f"round{r}", [tiles[i] for i in part])
+            for r, part in enumerate(np.array_split(np.arange(len(tiles)), args.rounds))
+            if part.size
+        ]
+        with revision_tree(args.compare) as tree:
+            for key in compared:
+                label = METHODS[key].label
+                ours, theirs = alternated(
+                    [
+                        functools.partial(run_code, REPO_ROOT, label, method=key, batch=args.batch),
+                        functools.partial(run_code, tree, label, method=key, batch=args.batch),
+                    ],
+                    rounds,
+                )
+                row(
+                    label,
+                    len(tiles),
+                    _measured(ours),
+                    tiles_confusion(ours.masks, tiles, len(labelset)),
+                )
+                row(f"{label} at {args.compare}", len(tiles), _measured(theirs),
+                    tiles_confusion(theirs.masks, tiles, len(labelset)), ours.masks)  # fmt: skip
     if args.official:
-        run = run_official(args.official, folder, args.official_tiles)
+        run = run_official(args.official, tile_folder("all", tiles), args.official_tiles)
         some = tiles[: args.official_tiles]
         pooled = tiles_confusion(run.masks, some, len(labelset))
         row("authors' code, ensemble", len(some), _measured(run), pooled)
