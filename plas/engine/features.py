@@ -347,7 +347,7 @@ def pixel_features(
     height, width = image.shape[:2]
     grid = grid_for(height, width, config.num_superpixels)
     fast = inference_encoder(encoder, config.precision, device)
-    tensor = torch.from_numpy(np.ascontiguousarray(image)).to(device)[None]
+    tensor = torch.from_numpy(np.stack([image])).to(device)  # a copy: images may be read-only
     features = encode(tensor, grid, fast, config)[0]  # [H * W, C_T]
     return features.T.reshape(-1, height, width)
 
