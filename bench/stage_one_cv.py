@@ -23,9 +23,10 @@ mean +- std of mIoU over draws. Rows:
 A second table gives the IoU of the ``RAREST`` rarest classes (by pixels over all tiles) per
 row, so that a mean that rises while a rare class is erased shows.
 
-Confusion matrices are cached per (method, count) under ``--cache`` (in a folder named by the
-points drawn), so a rerun (or a run with more methods) computes only what is missing. ``--moorea`` adds the held-out point table on the
-Moorea CoralNet export (half of each image's points in, the other half scored, two splits).
+Confusion matrices are cached per (method, count) under ``--cache``, in a folder named by the
+points drawn and the code version (an edit to plas/ starts a fresh cache), so a rerun (or a run
+with more methods) computes only what is missing. ``--moorea`` adds the held-out point table on
+the Moorea CoralNet export (half of each image's points in, the other half scored, two splits).
 
     python bench/stage_one_cv.py                         # the full table (long: about an hour)
     python bench/stage_one_cv.py --points 10 --draws 2 --limit 8   # smoke test
@@ -77,6 +78,7 @@ from plas.labels.masks import read_index_mask, sample_points
 from plas.labels.points import Points
 from plas.metrics import confusion_matrix, scores
 from plas.report.benchmark import downscale_pair
+from plas.version import code_version
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 PHOTO_PREFIX = 10  # tiles of one EilatMixx photo share their first 10 characters
@@ -889,10 +891,11 @@ def main(argv: list[str] | None = None) -> int:
     tiles = load_tiles(eilat, args.max_side, args.limit)
     folds = photo_folds(tiles, args.folds)
     num_classes = len(read_labelset(eilat / "legend.txt", "index_names"))
-    # The folder names the points drawn, so results from another sampling rule are never mixed in.
+    # The folder names the points drawn and the code (plas.version.code_version), so results
+    # from another sampling rule or from code that has since changed are never mixed in.
     first = draw_points(tiles[0], 10, 0)
     fingerprint = stable_hash(first.rows, first.cols, first.classes)[:10]
-    cache = Cache(args.cache / f"side{args.max_side}-points-{fingerprint}")
+    cache = Cache(args.cache / f"side{args.max_side}-points-{fingerprint}-code-{code_version()}")
 
     def log(message: str) -> None:
         print(message, file=sys.stderr, flush=True)
