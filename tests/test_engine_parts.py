@@ -7,10 +7,17 @@ import pytest
 import torch
 import torch.nn.functional as F
 from skimage.color import rgb2lab
+from skimage.measure import label as label_components
 
 from plas.config import PAPER_ENSEMBLE, EngineConfig, MemberConfig
 from plas.engine import propagate as propagate_module
-from plas.engine.assign import CANDIDATES, assign_pixels, connected_segments
+from plas.engine.assign import (
+    CANDIDATES,
+    assign_pixels,
+    connected_segments,
+    kept_borders,
+    segment_borders,
+)
 from plas.engine.classifier import SurveyClassifier
 from plas.engine.ensemble import vote
 from plas.engine.features import (
@@ -473,6 +480,20 @@ def test_connectivity_merges_small_islands_but_never_a_labelled_one():
     split = np.zeros((5, 9), dtype=np.int64)
     split[:, 4] = 1
     assert len(np.unique(connected_segments(split, np.array([], dtype=np.int64), 0))) == 3
+
+
+def test_kept_borders_are_the_rows_of_every_border_that_start_at_a_kept_segment():
+    rng = np.random.default_rng(0)
+    labels = rng.integers(0, 3, (30, 40))
+    segments = label_components(labels, background=-1, connectivity=1) - 1  # many, small
+    keep = rng.random(int(segments.max()) + 1) < 0.3
+    source, target, border = segment_borders(segments)
+    chosen = keep[source]
+    assert chosen.any() and not chosen.all()
+    for got, expected in zip(
+        kept_borders(segments, keep), (source[chosen], target[chosen], border[chosen]), strict=True
+    ):
+        np.testing.assert_array_equal(got, expected)
 
 
 # --- ensemble -----------------------------------------------------------------------------

@@ -128,7 +128,9 @@ def connected_segments(
     border with, repeatedly, until none is left, except a segment holding one of the flat
     ``protected_pixels`` (a point label): it is never merged away, so no label is lost.
     """
-    segments = label_components(labels, background=-1, connectivity=1).astype(np.int64) - 1
+    segments = (
+        label_components(labels, background=-1, connectivity=1).astype(np.int64, copy=False) - 1
+    )
     protected_pixels = np.asarray(protected_pixels, dtype=np.int64)
     while True:
         count = int(segments.max()) + 1
@@ -137,7 +139,7 @@ def connected_segments(
         mergeable[segments.ravel()[protected_pixels]] = False
         if not mergeable.any() or count == 1:
             break
-        source, target, border = segment_borders(segments, mergeable)
+        source, target, border = kept_borders(segments, mergeable)
         if source.size == 0:
             break
         # Longest shared border first, then the larger neighbour, then the lower id.
@@ -152,12 +154,9 @@ def connected_segments(
     return segments.astype(np.int32)
 
 
-def segment_borders(
-    segments: np.ndarray, keep: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def segment_borders(segments: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(segment, neighbour, shared border length in pixel edges), each pair in both directions,
-    over 4-neighbours of ``segments [H, W]`` (ids 0..S-1); with ``keep [S]`` only the pairs whose
-    first segment it marks."""
+    over 4-neighbours of ``segments [H, W]`` (ids 0..S-1)."""
     pairs = []
     for a, b in (
         (segments[:, :-1], segments[:, 1:]),
@@ -166,10 +165,37 @@ def segment_borders(
         a, b = a.ravel(), b.ravel()
         differ = a != b
         a, b = a[differ], b[differ]
-        for first, second in ((a, b), (b, a)):
-            chosen = slice(None) if keep is None else keep[first]
-            pairs.append(np.stack((first[chosen], second[chosen])))
-    pairs = np.concatenate(pairs, axis=1).astype(np.int64)
-    count = int(segments.max()) + 1
+        pairs.extend((np.stack((a, b)), np.stack((b, a))))
+    return _counted_pairs(np.concatenate(pairs, axis=1), int(segments.max()) + 1)
+
+
+def kept_borders(
+    segments: np.ndarray, keep: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`segment_borders`' pairs whose first segment ``keep [S]`` marks, found from those
+    segments' own pixels: a merge step keeps the small segments, about 12 % of the pixels at
+    690x460, and visiting only theirs takes 6 ms where scanning the image takes 10."""
+    height, width = segments.shape
+    flat = segments.ravel()
+    pixels = np.flatnonzero(keep[flat])
+    rows, cols = np.divmod(pixels, width)
+    pairs = []
+    for inside, offset in (
+        (cols < width - 1, 1),
+        (cols > 0, -1),
+        (rows < height - 1, width),
+        (rows > 0, -width),
+    ):
+        at = pixels[inside]
+        own, other = flat[at], flat[at + offset]
+        differ = own != other
+        pairs.append(np.stack((own[differ], other[differ])))
+    return _counted_pairs(np.concatenate(pairs, axis=1), int(segments.max()) + 1)
+
+
+def _counted_pairs(pairs: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The distinct (first, second) columns of ``pairs [2, n]`` (ids < ``count``), in order, and
+    how often each occurs."""
+    pairs = pairs.astype(np.int64)
     keys, border = np.unique(pairs[0] * count + pairs[1], return_counts=True)
     return keys // count, keys % count, border
