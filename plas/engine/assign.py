@@ -41,16 +41,20 @@ def assign_pixels(
     the full argmax, without an [N, K] score tensor per member.
 
     Scores are laid out [tile, member x candidate, pixel] so the argmax over candidates runs
-    along a strided axis with the pixels vectorised, and a block's pixels are gathered from the
-    features in one copy (the last block repeats the image's last column as padding).
+    along a strided axis with the pixels vectorised. A block's pixel rows [T, X, Y, 1] are
+    gathered straight into a buffer whose last column is 1, so one GEMM of depth C_T + 3 gives
+    the whole score (the last block repeats the image's last column as padding).
     ``centres [M, K, 2 + C_T]``, sigmas [M].
     """
     members, k, dims = centres.shape
+    channels = dims - 2
     device = centres.device
     scale = feature_scale(centres, sigma_xy, sigma_t)  # [M, 1, D]
     inv_xy, inv_t = scale[:, 0, 0], scale[:, 0, -1]  # [M]
     weights = centres * scale  # [M, K, D]
     bias = -0.5 * (centres.square() * scale).sum(-1)  # [M, K]
+    # The score's coefficients in the order of a pixel row [T, X, Y, 1]: one GEMM per band.
+    coefficients = torch.cat((weights[..., 2:], weights[..., :2], bias[..., None]), dim=-1)
     count = min(CANDIDATES, k)
     width, tiles_x = source.width, math.ceil(source.width / TILE)
     slot_columns = torch.arange(tiles_x * TILE, device=device).clamp_max(width - 1)
@@ -58,35 +62,31 @@ def assign_pixels(
     x_range = source.x[slot_columns].amin(1), source.x[slot_columns].amax(1)  # [tiles_x] each
     member_of = torch.arange(members, device=device)[None, :, None]
     labels = torch.empty(members, source.height * width, dtype=torch.int32, device=device)
-    # Buffers for the largest band, viewed smaller for the last: no per-band allocation.
+    # Buffers for the largest band, viewed smaller for the last: no per-band allocation. The
+    # pixel rows' last column stays 1; T and X, Y are gathered into the others in place.
     band_slots = tiles_x * TILE * TILE
-    t_buffer = torch.empty(band_slots * (dims - 2), device=device)
+    row_buffer = torch.ones(band_slots, channels + 3, device=device)
     score_buffer = torch.empty(band_slots * members * count, device=device)
     for start, xy, features in source.bands(rows=TILE):
         rows, top = xy.shape[0] // width, start // width
         band_rows = torch.arange(rows, device=device)[None, :, None] * width
         slots = (band_rows + slot_columns[:, None, :]).reshape(-1)  # [tiles_x * rows * TILE]
-        pixel_t = torch.index_select(
-            features, 0, slots, out=t_buffer[: slots.numel() * (dims - 2)].view(slots.numel(), -1)
-        ).view(tiles_x, rows * TILE, -1)
-        pixel_xy = xy.index_select(0, slots).view(tiles_x, rows * TILE, 2)
+        pixel_rows = row_buffer[: slots.numel()]
+        torch.index_select(features, 0, slots, out=pixel_rows[:, :channels])
+        torch.index_select(xy, 0, slots, out=pixel_rows[:, channels : channels + 2])
+        pixel_rows = pixel_rows.view(tiles_x, rows * TILE, -1)  # [tiles_x, pixels, T X Y 1]
+        pixel_t, pixel_xy = pixel_rows[..., :channels], pixel_rows[..., channels : channels + 2]
         y_range = source.y[top], source.y[top + rows - 1]
         gap = _squared_gap(centres[..., :2], x_range, y_range)  # [M, tiles_x, K]
         nearest = gap.topk(min(count + 1, k), dim=-1, largest=False)
         candidates = nearest.indices[..., :count].transpose(0, 1)  # [tiles_x, M, L]
-        chosen = weights[member_of, candidates].reshape(tiles_x, members * count, dims)
-        chosen_xy_bias = torch.cat(
-            (chosen[..., :2], bias[member_of, candidates].reshape(tiles_x, members * count, 1)),
-            dim=2,
-        )
-        pixel_xy_one = torch.cat((pixel_xy, torch.ones_like(pixel_xy[..., :1])), dim=2)
+        chosen = coefficients[member_of, candidates].reshape(tiles_x, members * count, -1)
         scores = score_buffer[: tiles_x * members * count * rows * TILE]
         scores = torch.bmm(
-            chosen[..., 2:],
-            pixel_t.transpose(1, 2),
+            chosen,
+            pixel_rows.transpose(1, 2),
             out=scores.view(tiles_x, members * count, rows * TILE),
         )  # [tiles_x, M * L, pixels]
-        scores.baddbmm_(chosen_xy_bias, pixel_xy_one.transpose(1, 2))
         best, local = scores.view(tiles_x, members, count, -1).max(dim=2)  # [tiles_x, M, pixels]
         winner = torch.gather(candidates, 2, local)
         if count < k:
@@ -99,8 +99,7 @@ def assign_pixels(
             for member in range(members):
                 tile, position = torch.nonzero(doubtful[:, member], as_tuple=True)
                 if tile.numel():
-                    pixel = torch.cat((pixel_xy[tile, position], pixel_t[tile, position]), dim=1)
-                    full = torch.addmm(bias[member], pixel, weights[member].T)
+                    full = pixel_rows[tile, position] @ coefficients[member].T
                     winner[tile, member, position] = full.argmax(-1)
         labels[:, start + slots] = winner.transpose(0, 1).reshape(members, -1).int()
     return labels
