@@ -282,7 +282,6 @@ def optimise_centres(
     k, dims = centres.shape[1:]
     per_step = draws.shape[2]
     rows = torch.ones(problems, per_step, 1 + dims, device=device)  # the first column stays 1
-    staging = torch.empty(problems * per_step, flat_features.shape[1], device=device)
     scratch = Scratch(problems, per_step, k, device)
     point_scratch = Scratch(problems, point_rows.shape[1], k, device)
 
@@ -311,7 +310,7 @@ def optimise_centres(
         else:
             slots = torch.arange(running, device=device)
             flat_pixels, pixel_xy = state["flat_draws"][slots, draw], state["draw_xy"][slots, draw]
-        drawn = _gather_rows(pixel_xy, flat_features, flat_pixels, rows[:running], staging)
+        drawn = _gather_rows(pixel_xy, flat_features, flat_pixels, rows[:running])
         return loss_and_gradient(
             drawn, state["point_rows"][:running], state["class_slots"][:running], points.slots,
             state["counts"][:running], live, state["sigma_xy"][:running],
@@ -369,17 +368,16 @@ def _gather_rows(
     flat_features: torch.Tensor,
     flat_pixels: torch.Tensor,
     out: torch.Tensor,
-    staging: torch.Tensor,
 ) -> torch.Tensor:
     """[X, Y, T] of the drawn pixels into ``out [A, P, 1 + D]`` (its first column is left as
     it is): ``pixel_xy [A, P, 2]`` already gathered, T from ``flat_features [B * N, C_T]`` at
-    ``flat_pixels [A, P]`` (offset by their image), through ``staging [>= A * P, C_T]``: an
-    index_select into a fresh tensor faults its pages in again at every step (4x slower at
-    9,000 rows)."""
-    flat = flat_pixels.reshape(-1)
-    gathered = torch.index_select(flat_features, 0, flat, out=staging[: flat.numel()])
+    ``flat_pixels [A, P]`` (offset by their image), gathered straight into ``out``'s T columns:
+    an index_select into a fresh tensor faults its pages in again at every step (4x slower at
+    9,000 rows), and one through a buffer costs a copy."""
+    torch.index_select(
+        flat_features, 0, flat_pixels.reshape(-1), out=out.view(-1, out.shape[-1])[:, 3:]
+    )
     out[..., 1:3] = pixel_xy
-    out[..., 3:] = gathered.view(*flat_pixels.shape, -1)
     return out
 
 
