@@ -41,7 +41,7 @@ import itertools
 import sys
 import time
 from collections import defaultdict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -334,10 +334,9 @@ def run_trained_encoders(
     cache: Cache,
     num_classes: int,
     log: Callable[[str], None],
-    iterations: int | None = None,
+    overrides: Mapping[str, float] | None = None,
     dense_counts: Sequence[int] | None = None,
     objectives: Sequence[str] = ("dense", "points"),
-    learning_rate: float | None = None,
 ) -> None:
     """Per held-out fold, an encoder trained on the other folds' dense masks and one trained on
     their points only (``ENCODER_POINTS`` per tile, draw 0), each of ``objectives``, then PLAS
@@ -365,7 +364,7 @@ def run_trained_encoders(
             ]  # fmt: skip
             started = time.perf_counter()
             trained = fit_encoder(
-                samples, EncoderTrainConfig(labels=labels, scale=1.0, **_encoder_overrides(iterations, learning_rate)),
+                samples, EncoderTrainConfig(labels=labels, scale=1.0, **(overrides or {})),
                 out_dir=cache.folder / "encoders" / f"fold{fold}-{labels}", progress=log,
             )  # fmt: skip
             log(f"encoder fold {fold} {labels}: {time.perf_counter() - started:.0f} s")
@@ -386,9 +385,13 @@ def run_trained_encoders(
             cache.save()
 
 
-def _encoder_overrides(iterations: int | None, learning_rate: float | None) -> dict[str, float]:
+def _encoder_overrides(args: argparse.Namespace) -> dict[str, float]:
     """The EncoderTrainConfig fields the command line set (the others keep their defaults)."""
-    given = {"iterations": iterations, "learning_rate": learning_rate}
+    given = {
+        "iterations": args.encoder_iterations,
+        "learning_rate": args.encoder_learning_rate,
+        "crop_size": args.encoder_crop_size,
+    }
     return {name: value for name, value in given.items() if value is not None}
 
 
@@ -847,6 +850,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--encoder-objectives", default="dense,points", help="which encoders --encoders trains"
     )
     parser.add_argument("--encoder-learning-rate", type=float, help="default: EncoderTrainConfig's")
+    parser.add_argument(
+        "--encoder-crop-size", type=int,
+        help="default: EncoderTrainConfig's; the cache does not key on the --encoder-* settings, so "
+        "give each its own --cache",
+    )  # fmt: skip
     parser.add_argument("--skip-plas", action="store_true", help="baselines only")
     parser.add_argument(
         "--auto", action="store_true",
@@ -905,8 +913,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.encoders_only:
         dense_counts = [int(c) for c in args.dense_encoders.split(",") if c]
         run_trained_encoders(tiles, folds, encoder_counts, args.draws, cache, num_classes, log,
-                             args.encoder_iterations, dense_counts, objectives,
-                             args.encoder_learning_rate)  # fmt: skip
+                             _encoder_overrides(args), dense_counts, objectives)  # fmt: skip
         return 0
     if args.auto:
         for count in [] if args.table_only else counts:  # a stopped run has whole counts
@@ -921,8 +928,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.skip_plas:
             run_plas(tiles, counts, args.draws, factors, cache, num_classes, log, args.tune_below)
         run_trained_encoders(tiles, folds, encoder_counts, args.draws, cache, num_classes, log,
-                             args.encoder_iterations, objectives=objectives,
-                             learning_rate=args.encoder_learning_rate)  # fmt: skip
+                             _encoder_overrides(args), objectives=objectives)  # fmt: skip
     print_table(cache, tiles, folds, counts, args.draws, factors, baselines)
     return 0
 
