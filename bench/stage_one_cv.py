@@ -64,7 +64,7 @@ from plas.engine.ensemble import vote
 from plas.engine.features import FullResolutionFeatures, build_encoder, pixel_features
 from plas.engine.grid import grid_for
 from plas.engine.pipeline import propagate
-from plas.engine.propagate import segment_classes
+from plas.engine.propagate import member_segment_means, segment_classes
 from plas.engine.survey import (
     features_at_points,
     fit_survey_classifier,
@@ -222,6 +222,7 @@ def run_plas(
                     points = draw_points(tile, count, draw)
                     result = propagate(tile.image, points, config, encoder=encoder)
                     flat = points.rows.astype(np.int64) * width + points.cols
+                    means = member_segment_means(result.segments, source)
                     for rule, update in RULES.items():
                         rule_engine = engine.model_copy(update=update)
                         kind = rule_engine.survey_features
@@ -229,8 +230,11 @@ def run_plas(
                             segment_classes(
                                 segments, flat, points.classes, source, member, rule_engine,
                                 classifiers[kind][draw], context if kind == "imagenet" else None,
+                                member_means,
                             )[segments]
-                            for segments, member in zip(result.segments, members, strict=True)
+                            for segments, member, member_means in zip(
+                                result.segments, members, means, strict=True
+                            )
                         ])  # fmt: skip
                         mask, _ = vote(masks, base.tie_break)
                         matrix = tile.confusion(mask, num_classes)

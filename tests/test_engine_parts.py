@@ -338,14 +338,14 @@ def test_member_means_summed_in_bands_are_each_members_means(monkeypatch):
     monkeypatch.setattr(propagate_module, "BAND_BYTES", 5 * 3 * 4)
     low = torch.rand(6 * 8, 3)
     source = FullResolutionFeatures(low, grid_for(6, 8, 4), 6, 8)
-    counts = (4, 7)
-    members = [torch.randint(0, count, (6 * 8,)) for count in counts]
-    for segments, count, means in zip(
-        members, counts, member_segment_means(members, counts, source), strict=True
-    ):
+    rng = np.random.default_rng(0)
+    members = [rng.permutation(np.arange(6 * 8) % count).reshape(6, 8) for count in (4, 7)]
+    members[1][members[1] == 2] = 3  # an id with no pixel: its mean is 0
+    for segments, means in zip(members, member_segment_means(members, source), strict=True):
+        flat = torch.from_numpy(segments.ravel())
         expected = [
-            low[segments == s].mean(0) if (segments == s).any() else torch.zeros(3)
-            for s in range(count)
+            low[flat == s].mean(0) if (flat == s).any() else torch.zeros(3)
+            for s in range(int(segments.max()) + 1)
         ]
         torch.testing.assert_close(means, torch.stack(expected))
 

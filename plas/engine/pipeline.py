@@ -230,9 +230,7 @@ def _member_masks(
     )
     means: list[torch.Tensor | None] = [None] * len(members)
     if engine.fallback_class is None and flat_points.size:
-        device = source.features.device
-        flat = [torch.from_numpy(s.ravel().astype(np.int64)).to(device) for s in segments]
-        means = list(member_segment_means(flat, [int(s.max()) + 1 for s in segments], source))
+        means = list(member_segment_means(segments, source))
 
     def mask_of(member_index: int, member: MemberConfig) -> np.ndarray:
         member_segments = segments[member_index]

@@ -44,19 +44,30 @@ def segment_means(
     processing-resolution pixel (exact means would upsample every feature again, per member,
     only to choose which labelled segment is most similar).
     """
-    return member_segment_means([segments], [count], source)[0]
+    return _means_of_members([segments], [count], source)[0]
 
 
 def member_segment_means(
-    segments: Sequence[torch.Tensor], counts: Sequence[int], source: FullResolutionFeatures
+    segments: Sequence[np.ndarray], source: FullResolutionFeatures
 ) -> list[torch.Tensor]:
-    """:func:`segment_means` of each member's segments of one image, reading the features once.
+    """:func:`segment_means` of each member's segments [H, W] (ids 0..S-1) of one image,
+    reading the features once: what every unlabelled rule compares, so a caller that labels the
+    same segments several times (the members, or auto's rules) computes them once.
 
     At full resolution on a CPU the sums run a band of pixels at a time, every member adding the
     band while it is in cache: the same sums in the same order as one pass per member, which
     read the [H * W, C_T] table once per member (three members at 690x460, one thread of an
     Intel Xeon Ice Lake: 33 ms against 46).
     """
+    device = source.features.device
+    flat = [torch.from_numpy(s.ravel().astype(np.int64)).to(device) for s in segments]
+    return _means_of_members(flat, [int(s.max()) + 1 for s in segments], source)
+
+
+def _means_of_members(
+    segments: Sequence[torch.Tensor], counts: Sequence[int], source: FullResolutionFeatures
+) -> list[torch.Tensor]:
+    """Segment means of flat ``segments [H * W]`` with ``counts`` ids each (see above)."""
     features = source.features  # [n, C_T] at the processing resolution
     channels, device = features.shape[1], features.device
     sums = [torch.zeros(count, channels, device=device) for count in counts]
@@ -115,8 +126,8 @@ def segment_classes(
     ``engine.fallback_class`` when set, else ``engine.unlabelled_rule`` with the member's
     bandwidths (see the module docstring). ``survey_source``: the features the survey classifier
     reads, pooled per segment (:func:`plas.engine.survey.survey_source`; None: ``source``'s T).
-    ``means``: :func:`segment_means` of ``segments`` when the caller has them (the pipeline
-    computes every member's at once, :func:`member_segment_means`).
+    ``means``: :func:`segment_means` of ``segments`` when the caller has them
+    (:func:`member_segment_means`).
     """
     flat = segments.ravel()
     count = int(flat.max()) + 1

@@ -30,7 +30,7 @@ from plas.engine.features import (
 )
 from plas.engine.grid import grid_for
 from plas.engine.pipeline import propagate
-from plas.engine.propagate import segment_classes
+from plas.engine.propagate import member_segment_means, segment_classes
 from plas.engine.survey import features_at_points, fit_survey_classifier, survey_regularisation
 from plas.labels.points import Points
 from plas.seeds import derive_seed
@@ -203,14 +203,16 @@ def candidate_masks(
     result = propagate(image, given, factor_config, device=device, encoder=encoder)
     members = factor_config.active_members
     flat = given.rows.astype(np.int64) * image.shape[1] + given.cols
+    means = member_segment_means(result.segments, source)  # the same for every rule
     masks = {}
     for candidate in candidates:
         engine = factor_config.engine.model_copy(update={"unlabelled_rule": candidate.rule})
         member_masks = np.stack([
             segment_classes(
-                segments, flat, given.classes, source, member, engine, classifier, survey_source
+                segments, flat, given.classes, source, member, engine, classifier, survey_source,
+                member_means,
             )[segments]
-            for segments, member in zip(result.segments, members, strict=True)
+            for segments, member, member_means in zip(result.segments, members, means, strict=True)
         ])  # fmt: skip
         masks[candidate], _ = vote(member_masks, config.tie_break)
     return masks
