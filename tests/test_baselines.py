@@ -151,6 +151,17 @@ def test_random_walker_follows_colour_edges_where_the_nearest_point_does_not() -
     assert small.mask.shape == truth.shape and accuracy(small.mask, truth) > 0.93
 
 
+def test_random_walker_iterative_solver_approximates_the_direct_one() -> None:
+    image, truth = blob_scene()
+    points = sample_points(truth, 12, seed=3)
+    direct = random_walker_labels(image, points, RandomWalkerConfig(max_side=None)).mask
+    iterative = random_walker_labels(
+        image, points, RandomWalkerConfig(max_side=None, solver="conjugate-gradient")
+    ).mask
+    assert accuracy(iterative, truth) > 0.97
+    assert (direct == iterative).mean() > 0.99
+
+
 def test_random_walker_without_points_or_with_one_class() -> None:
     image, truth = blob_scene()
     assert (random_walker_labels(image, Points.empty()).mask == U).all()

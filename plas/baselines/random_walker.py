@@ -3,15 +3,18 @@ seeds, and the comparison a reviewer asks for.
 
 Each pixel takes the class whose seeds a random walk from it reaches first with the highest
 probability, with edge weights exp(-beta |I_a - I_b|^2) between 4-neighbours on CIELAB
-(scikit-image's ``random_walker``, conjugate gradient with a Jacobi preconditioner). One sparse
-solve per class costs seconds per 690x460 image, so it runs on a working resolution (longest side
-``max_side``) and the labels are looked up at full resolution, as the multilevel baselines do.
+(scikit-image's ``random_walker``). By default the linear system is solved exactly by sparse LU
+(``solver: direct``): at the working resolution (longest side ``max_side``, 345 px) that took
+0.5-0.6 s per image against 0.9-2.5 s for conjugate gradient with a Jacobi preconditioner at
+tolerance 1e-3, whose inexact solution moved 0.1-7 % of the labels (12 EilatMixx tile-draws, AMD
+EPYC). The labels are looked up at full resolution, as the multilevel baselines do.
 Several points on one pixel vote (majority, ties to the lowest class index).
 """
 
 from __future__ import annotations
 
 import time
+from typing import Literal
 
 import numpy as np
 from pydantic import Field
@@ -35,7 +38,10 @@ class RandomWalkerConfig(Strict):
         "its default 130 breaks walks at mild noise: 0.85 accuracy where 30 gives 1.0 on the "
         "three-colour test scene",
     )
-    tolerance: float = Field(1e-3, gt=0, description="conjugate-gradient tolerance")
+    solver: Literal["direct", "conjugate-gradient"] = Field(
+        "direct", description="exact sparse LU, or Jacobi-preconditioned conjugate gradient"
+    )
+    tolerance: float = Field(1e-3, gt=0, description="solver conjugate-gradient: its tolerance")
     max_side: int | None = Field(
         345, ge=16, description="working resolution's longest side; None = full"
     )
@@ -68,7 +74,7 @@ def random_walker_labels(
                 lab,
                 seeds.reshape(shape),
                 beta=config.beta,
-                mode="cg_j",
+                mode="bf" if config.solver == "direct" else "cg_j",
                 tol=config.tolerance,
                 channel_axis=-1,
             )
