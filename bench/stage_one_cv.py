@@ -173,8 +173,11 @@ class Cache:
         return self.folder / f"{method.replace(' ', '_')}@{count}.npz"
 
 
-def plas_method(factor: float, rule: str) -> str:
-    return f"plas f={factor:g} {rule}"
+def plas_method(factor: float, rule: str, trained: str | None = None) -> str:
+    """Cache name of PLAS at a conflict factor and rule, on the random-init encoder or on the
+    per-fold encoder trained on ``trained`` labels ("dense" or "points")."""
+    encoder = "" if trained is None else f"encoder-{trained} "
+    return f"plas {encoder}f={factor:g} {rule}"
 
 
 def run_plas(
@@ -186,17 +189,25 @@ def run_plas(
     num_classes: int,
     log: Callable[[str], None],
     tune_below: int,
+    trained: tuple[str, str] | None = None,
+    survey: Sequence[Tile] | None = None,
 ) -> None:
     """Every (factor, rule) PLAS variant (factors other than 1 only below ``tune_below``
     points); one propagation per factor, rules re-scored on its
-    segments (the rule does not change the superpixels)."""
+    segments (the rule does not change the superpixels). ``trained``: (labels, weights) of a
+    trained encoder to use instead of the random-init one; ``survey``: the tiles whose points
+    the survey classifiers learn from (default: ``tiles``)."""
     base = PropagationConfig()
     engine = base.engine.model_copy(update={"density": "fixed"})
+    labels = None
+    if trained is not None:
+        labels, weights = trained
+        engine = engine.model_copy(update={"weights": weights})
     encoder = build_encoder(engine)
     for count in counts:
         classifiers = {
             kind: _survey_classifiers(
-                tiles, count, draws, engine.model_copy(update={"survey_features": kind}),
+                survey or tiles, count, draws, engine.model_copy(update={"survey_features": kind}),
                 encoder, num_classes,
             )
             for kind in ("engine", "imagenet")
@@ -211,7 +222,7 @@ def run_plas(
             for tile in tiles:
                 todo = [
                     d for d in range(draws)
-                    if not all(cache.has(plas_method(factor, r), count, tile.name, d) for r in RULES)
+                    if not all(cache.has(plas_method(factor, r, labels), count, tile.name, d) for r in RULES)
                 ]  # fmt: skip
                 if not todo:
                     continue
@@ -238,9 +249,11 @@ def run_plas(
                         ])  # fmt: skip
                         mask, _ = vote(masks, base.tie_break)
                         matrix = tile.confusion(mask, num_classes)
-                        cache.put(plas_method(factor, rule), count, tile.name, draw, matrix)
+                        cache.put(plas_method(factor, rule, labels), count, tile.name, draw, matrix)
             cache.save()
-            log(f"plas factor {factor:g} @ {count}: {time.perf_counter() - started:.0f} s")
+            log(
+                f"plas {labels or ''} factor {factor:g} @ {count}: {time.perf_counter() - started:.0f} s"
+            )
 
 
 def _engine_source(tile, encoder, engine) -> FullResolutionFeatures:
@@ -326,10 +339,6 @@ def run_baselines(
 ENCODER_POINTS = 100  # the points-only encoder learns from this many points per training tile
 
 
-def encoder_method(labels: str) -> str:
-    return f"plas encoder-{labels}"
-
-
 def run_trained_encoders(
     tiles: Sequence[Tile],
     folds: dict[str, int],
@@ -341,10 +350,14 @@ def run_trained_encoders(
     overrides: Mapping[str, float] | None = None,
     dense_counts: Sequence[int] | None = None,
     objectives: Sequence[str] = ("dense", "points"),
+    factors: Sequence[float] = (1.0,),
+    tune_below: int = 0,
 ) -> None:
     """Per held-out fold, an encoder trained on the other folds' dense masks and one trained on
-    their points only (``ENCODER_POINTS`` per tile, draw 0), each of ``objectives``, then PLAS
-    with each on the fold at ``counts`` (the dense encoder at ``dense_counts`` when given)."""
+    their points only (``ENCODER_POINTS`` per tile, draw 0), each of ``objectives``, then every
+    PLAS variant of :func:`run_plas` with it on the fold at ``counts`` (the dense encoder at
+    ``dense_counts`` when given), its survey classifiers fitted on every tile's points on the
+    trained features. A trained encoder is cached by its card, so a rerun only scores."""
     from plas.config import EncoderTrainConfig
     from plas.encoder.data import EncoderSample
     from plas.encoder.train import fit_encoder
@@ -353,15 +366,6 @@ def run_trained_encoders(
         train = [t for t in tiles if folds[t.photo] != fold]
         test = [t for t in tiles if folds[t.photo] == fold]
         for labels in objectives:
-            method = encoder_method(labels)
-            label_counts = dense_counts if labels == "dense" and dense_counts else counts
-            if all(
-                cache.has(method, c, t.name, d)
-                for c in label_counts
-                for t in test
-                for d in range(draws)
-            ):
-                continue
             samples = [
                 EncoderSample(t.image, t.mask if labels == "dense" else draw_points(t, ENCODER_POINTS, 0), t.name)
                 for t in train
@@ -372,21 +376,11 @@ def run_trained_encoders(
                 out_dir=cache.folder / "encoders" / f"fold{fold}-{labels}", progress=log,
             )  # fmt: skip
             log(f"encoder fold {fold} {labels}: {time.perf_counter() - started:.0f} s")
-            config = PropagationConfig()
-            config = config.model_copy(
-                update={"engine": config.engine.model_copy(update={"weights": trained.weights})}
-            )
-            encoder = build_encoder(config.engine)
-            for count in label_counts:
-                for tile in test:
-                    for draw in range(draws):
-                        if cache.has(method, count, tile.name, draw):
-                            continue
-                        points = draw_points(tile, count, draw)
-                        mask = propagate(tile.image, points, config, encoder=encoder).mask
-                        matrix = tile.confusion(mask, num_classes)
-                        cache.put(method, count, tile.name, draw, matrix)
-            cache.save()
+            label_counts = dense_counts if labels == "dense" and dense_counts else counts
+            run_plas(
+                test, label_counts, draws, factors, cache, num_classes, log, tune_below,
+                trained=(labels, trained.weights), survey=tiles,
+            )  # fmt: skip
 
 
 def _encoder_overrides(args: argparse.Namespace) -> dict[str, float]:
@@ -597,22 +591,30 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
                 cache, candidates, count, tiles, folds, draws_at[count]
             )
         row(label, values=values)
-    shipped = {
-        c: [pooled_miou(cache, plas_method(conflict_scale(c), "similarity"), c, names, d) for d in range(draws_at[c])]
-        for c in counts
-        if complete_draws(cache, plas_method(conflict_scale(c), "similarity"), c, names, draws_at[c]) == draws_at[c]
-    }  # fmt: skip
-    row("plas shipped (density auto)", values=shipped)
+
+    def shipped(trained: str | None = None) -> dict[int, list[float]]:
+        """The default rule at the density schedule's conflict factor of each count."""
+        method = {c: plas_method(conflict_scale(c), "similarity", trained) for c in counts}
+        return {
+            c: [pooled_miou(cache, method[c], c, names, d) for d in range(draws_at[c])]
+            for c in counts
+            if complete_draws(cache, method[c], c, names, draws_at[c]) == draws_at[c]
+        }
+
+    row("plas shipped (density auto)", values=shipped())
     row("plas auto (own points)", AUTO)
     for labels in ("dense", "points"):
-        row(f"plas + {labels} encoder (cv)", encoder_method(labels))
+        if any(cache.table(plas_method(1.0, "similarity", labels), c) for c in counts):
+            row(f"plas + {labels} encoder (cv)", values=shipped(labels))
+            for rule in RULES:
+                row(f"  {labels} encoder {rule}", plas_method(1.0, rule, labels))
     print(
         f"EilatMixx {len(tiles)} tiles, {len(set(folds.values()))} photo folds; mIoU, mean ±std over point draws"
     )
-    print(f"{'draws':<28}" + "".join(f"{draws_at[c]:>13}" for c in counts))
-    print(f"{'method':<28}" + "".join(f"{c:>13}" for c in counts))
+    print(f"{'draws':<36}" + "".join(f"{draws_at[c]:>13}" for c in counts))
+    print(f"{'method':<36}" + "".join(f"{c:>13}" for c in counts))
     for label, values in rows:
-        print(f"{label:<28}" + "".join(f"{values.get(c, '-'):>13}" for c in counts))
+        print(f"{label:<36}" + "".join(f"{values.get(c, '-'):>13}" for c in counts))
     for label, per_count in choices.items():
         print(
             f"{label} chose, per fold: "
@@ -634,7 +636,7 @@ def _print_rare_classes(cache, tiles, counts, draws_at, rows) -> None:
     rarest = present[np.argsort(pixels[present])][:RAREST]
     share = ", ".join(f"class {c} {100 * pixels[c] / pixels.sum():.1f} %" for c in rarest)
     print(f"IoU of the rarest classes ({share}), mean over draws")
-    print(f"{'method':<28}" + "".join(f"{f'{c} @ {k}':>10}" for k in counts for c in rarest))
+    print(f"{'method':<36}" + "".join(f"{f'{c} @ {k}':>10}" for k in counts for c in rarest))
     names = [t.name for t in tiles]
     for label, method in rows:
         cells = []
@@ -648,14 +650,14 @@ def _print_rare_classes(cache, tiles, counts, draws_at, rows) -> None:
                 for d in range(draws_at[count])
             ]
             cells += [f"{100 * np.mean([p[int(c)] for p in per_draw]):.1f}" for c in rarest]
-        print(f"{label:<28}" + "".join(f"{cell:>10}" for cell in cells))
+        print(f"{label:<36}" + "".join(f"{cell:>10}" for cell in cells))
 
 
 def _print_partial_encoders(cache, tiles, folds, counts, draws_at, fixed) -> None:
-    """Encoder rows whose folds are not all done: scored on the folds that are, beside PLAS
-    fixed on the same tiles."""
+    """Trained-encoder rows (factor 1, similarity) whose folds are not all done: scored on the
+    folds that are, beside PLAS fixed on the same tiles."""
     for labels in ("dense", "points"):
-        method = encoder_method(labels)
+        method = plas_method(1.0, "similarity", labels)
         for count in counts:
             done = [
                 t.name for t in tiles
@@ -715,16 +717,18 @@ def split_points(points: Points, split: int) -> tuple[Points, Points]:
     return subset(order[:half]), subset(order[half:])
 
 
-def moorea_table(images: Sequence[PointImage], num_classes: int, splits: int, methods) -> None:
+def moorea_table(
+    images: Sequence[PointImage], num_classes: int, splits: int, methods, max_side: int
+) -> None:
     """Held-out point accuracy and mean class recall per method, averaged over splits."""
     engine = PropagationConfig().engine
     encoder = build_encoder(engine)
     registry = MethodRegistry(encoder=encoder)
     print(
-        f"Moorea CoralNet export, {len(images)} images at 690 px, {splits} splits; "
+        f"Moorea CoralNet export, {len(images)} images at {max_side} px, {splits} splits; "
         "scored at the held-out half of each image's points"
     )
-    print(f"{'method':<28}{'accuracy':>16}{'class recall':>16}")
+    print(f"{'method':<36}{'accuracy':>16}{'class recall':>16}")
     for method in methods:
         accuracy, recall, notes = [], [], []
         for split in range(splits):
@@ -758,7 +762,7 @@ def moorea_table(images: Sequence[PointImage], num_classes: int, splits: int, me
             accuracy.append(100 * score.pa)
             recall.append(100 * score.mpa)
         print(
-            f"{method:<28}{np.mean(accuracy):>10.1f} ±{np.std(accuracy):3.1f}"
+            f"{method:<36}{np.mean(accuracy):>10.1f} ±{np.std(accuracy):3.1f}"
             f"{np.mean(recall):>10.1f} ±{np.std(recall):3.1f}",
             flush=True,
         )
@@ -896,7 +900,7 @@ def main(argv: list[str] | None = None) -> int:
             methods = [*baselines, *args.moorea_methods.split(",")]
         if args.auto:
             methods = ["nearest", "plas-ensemble", AUTO]
-        moorea_table(images, num_classes, splits=args.splits, methods=methods)
+        moorea_table(images, num_classes, args.splits, methods, args.max_side)
         return 0
     counts = [int(c) for c in args.points.split(",")]
     factors = [float(f) for f in args.factors.split(",")]
@@ -917,7 +921,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.encoders_only:
         dense_counts = [int(c) for c in args.dense_encoders.split(",") if c]
         run_trained_encoders(tiles, folds, encoder_counts, args.draws, cache, num_classes, log,
-                             _encoder_overrides(args), dense_counts, objectives)  # fmt: skip
+                             _encoder_overrides(args), dense_counts, objectives, factors,
+                             args.tune_below)  # fmt: skip
         return 0
     if args.auto:
         for count in [] if args.table_only else counts:  # a stopped run has whole counts
@@ -932,7 +937,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.skip_plas:
             run_plas(tiles, counts, args.draws, factors, cache, num_classes, log, args.tune_below)
         run_trained_encoders(tiles, folds, encoder_counts, args.draws, cache, num_classes, log,
-                             _encoder_overrides(args), objectives=objectives)  # fmt: skip
+                             _encoder_overrides(args), objectives=objectives, factors=factors,
+                             tune_below=args.tune_below)  # fmt: skip
     print_table(cache, tiles, folds, counts, args.draws, factors, baselines)
     return 0
 
