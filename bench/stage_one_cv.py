@@ -623,6 +623,11 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
     rare_rows = [(method, method) for method in baselines]
     rare_rows += [("plas fixed", fixed)]
     rare_rows += [(f"plas {r}", plas_method(1.0, r)) for r in RULES if r != "similarity"]
+    rare_rows += [("plas auto (own points)", AUTO)]
+    rare_rows += [
+        (f"  {t} encoder similarity", plas_method(1.0, "similarity", t))
+        for t in ("dense", "points")
+    ]
     _print_rare_classes(cache, tiles, counts, draws_at, rare_rows)
     _print_partial_encoders(cache, tiles, folds, counts, draws_at, fixed)
 
