@@ -615,6 +615,9 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
     print(f"{'method':<36}" + "".join(f"{c:>13}" for c in counts))
     for label, values in rows:
         print(f"{label:<36}" + "".join(f"{values.get(c, '-'):>13}" for c in counts))
+    _print_lead(
+        cache, names, counts, draws_at, baselines, {"plas shipped": shipped(), "plas auto": AUTO}
+    )
     for label, per_count in choices.items():
         print(
             f"{label} chose, per fold: "
@@ -630,6 +633,39 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
     ]
     _print_rare_classes(cache, tiles, counts, draws_at, rare_rows)
     _print_partial_encoders(cache, tiles, folds, counts, draws_at, fixed)
+
+
+def _print_lead(cache, names, counts, draws_at, baselines, ours) -> None:
+    """Each of ``ours`` (label -> cache method, or per-count values per draw) minus the best
+    baseline at each count, paired on the same draws: the lead the targets are judged on."""
+    for label, method in ours.items():
+        cells = []
+        for count in counts:
+            draws = range(draws_at[count])
+            done = [
+                b
+                for b in baselines
+                if complete_draws(cache, b, count, names, len(draws)) == len(draws)
+            ]
+            if isinstance(method, str):
+                complete = complete_draws(cache, method, count, names, len(draws)) == len(draws)
+                values = (
+                    [pooled_miou(cache, method, count, names, d) for d in draws]
+                    if complete
+                    else None
+                )
+            else:
+                values = method.get(count)
+            if not done or values is None:
+                cells.append(f"{count}: -")
+                continue
+            per_baseline = {
+                b: [pooled_miou(cache, b, count, names, d) for d in draws] for b in done
+            }
+            best = max(per_baseline, key=lambda b: np.mean(per_baseline[b]))
+            lead = np.subtract(values, per_baseline[best])
+            cells.append(f"{count}: {np.mean(lead):+.1f} ±{np.std(lead):.1f} vs {best}")
+        print(f"{label} - best baseline, paired over draws: " + "; ".join(cells))
 
 
 def _print_rare_classes(cache, tiles, counts, draws_at, rows) -> None:
