@@ -63,13 +63,18 @@ def _scores(result: ScoreSummary) -> str:
 
 
 def summary_lines(result: ReprocessSummary) -> list[str]:
-    """The numbers a person wants at the end of a run: masks, cache hits and metrics."""
+    """The numbers a person wants at the end of a run: masks, cache hits, auto's choice and the
+    accuracy it expects, and metrics."""
+    from plas.engine.auto.record import describe
+
     lines = ["", "PLAS run finished", f"  outputs under {result.storage_root}"]
     for survey, s in result.propagation.items():
         lines.append(
             f"  {survey}: {s.images} images, {s.computed} masks written, "
             f"{s.already_stored} unchanged (cache), {s.quarantined} quarantined"
         )
+        if s.auto:
+            lines.append(f"    {describe(s.auto)}")
         score = result.propagation_scores.get(survey)
         if score:
             lines.append(f"    propagated masks vs dense ground truth: {_scores(score)}")

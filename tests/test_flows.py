@@ -668,6 +668,8 @@ def test_auto_chooses_once_per_survey_records_it_and_a_grown_survey_chooses_agai
     attributes, the run summary and the catalogue's estimates table; a grown survey chooses
     again (and, as with the 'survey' rule, recomputes every mask)."""
     from plas.stage_one import AUTO_SETTINGS_KEY, survey_jobs, survey_points_key
+    from plas_flows.cli import summary_lines
+    from plas_flows.reprocess import ReprocessSummary
 
     catalog = write_catalog(tmp_path, suim_dir, n_images=3, points=24)
     text = catalog.read_text().replace(
@@ -694,6 +696,13 @@ def test_auto_chooses_once_per_survey_records_it_and_a_grown_survey_chooses_agai
     assert estimate.estimated_accuracy == first.auto["estimate"]["accuracy"]
     assert estimate.accuracy_chosen == first.auto["estimate"]["accuracy_chosen"]
     assert first.auto["default_rule"] == "similarity"
+    run = ReprocessSummary(
+        storage_root=root, ingest={}, propagation={SURVEY: first}, propagation_scores={},
+        evaluation=None,
+    )  # fmt: skip
+    expected = f"expected point accuracy {100 * first.auto['estimate']['accuracy']:.1f} %"
+    (line,) = [line for line in summary_lines(run) if "auto chose" in line]
+    assert line.startswith(f"    auto chose {chosen}, conflict factor") and expected in line
     written = stored(catalog)
 
     second = propagate_survey(params)

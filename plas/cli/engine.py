@@ -289,21 +289,12 @@ def _propagate_in_batches(
     palette = palette_for(labelset)
     sink = PngFolder(args.out, args.overwrite, colour_out=args.color_out, palette=palette)
     if config.engine.unlabelled_rule == "auto":
+        from plas.engine.auto.record import describe
         from plas.stage_one import choose_jobs_settings
 
         choice = choose_jobs_settings(jobs, config, len(labelset), encoder=encoder, device=device)
         config = choice.chosen.apply(config)
-        estimate = choice.estimate
-        print(
-            f"auto chose {choice.chosen.rule}, conflict factor {choice.chosen.conflict_factor:g} "
-            f"(default {choice.default.rule}, {choice.default.conflict_factor:g}) on "
-            f"{choice.held_out_points} held-out points of {len(choice.image_ids)} images; "
-            f"expected point accuracy {100 * estimate.accuracy:.1f} % (standard error "
-            f"{100 * estimate.accuracy_se:.1f}), mean class recall "
-            f"{100 * estimate.class_recall:.1f} % at {estimate.points_per_image:.1f} points "
-            "per image",
-            file=sys.stderr,
-        )
+        print(describe(choice.to_json()), file=sys.stderr)
     classifier = None
     if config.engine.unlabelled_rule == "survey":
         print(f"fitting the survey classifier on the points of {len(jobs)} images", file=sys.stderr)

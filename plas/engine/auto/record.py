@@ -4,6 +4,7 @@ step itself (:mod:`plas.engine.auto.choice`, on a worker) needs."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -47,3 +48,18 @@ class AutoChoice:
                 for s in self.scores
             ],
         }
+
+
+def describe(choice: Mapping[str, Any]) -> str:
+    """One line for a person: what the survey chose (``AutoChoice.to_json``) and the accuracy
+    its masks can expect."""
+    estimate = choice["estimate"]
+    return (
+        f"auto chose {choice['rule']}, conflict factor {choice['conflict_factor']:g} "
+        f"(default {choice['default_rule']}, {choice['default_conflict_factor']:g}) on "
+        f"{choice['held_out_points']} held-out points of {choice['images']} images; "
+        f"expected point accuracy {100 * estimate['accuracy']:.1f} % (standard error "
+        f"{100 * estimate['accuracy_se']:.1f}), mean class recall "
+        f"{100 * estimate['class_recall']:.1f} % at {estimate['points_per_image']:.1f} points "
+        "per image"
+    )
