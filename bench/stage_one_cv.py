@@ -366,6 +366,9 @@ def run_trained_encoders(
         train = [t for t in tiles if folds[t.photo] != fold]
         test = [t for t in tiles if folds[t.photo] == fold]
         for labels in objectives:
+            label_counts = dense_counts if labels == "dense" and dense_counts else counts
+            if not label_counts:
+                continue
             samples = [
                 EncoderSample(t.image, t.mask if labels == "dense" else draw_points(t, ENCODER_POINTS, 0), t.name)
                 for t in train
@@ -376,7 +379,6 @@ def run_trained_encoders(
                 out_dir=cache.folder / "encoders" / f"fold{fold}-{labels}", progress=log,
             )  # fmt: skip
             log(f"encoder fold {fold} {labels}: {time.perf_counter() - started:.0f} s")
-            label_counts = dense_counts if labels == "dense" and dense_counts else counts
             run_plas(
                 test, label_counts, draws, factors, cache, num_classes, log, tune_below,
                 trained=(labels, trained.weights), survey=tiles,
@@ -560,13 +562,17 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
     counts = [c for c in counts if draws_at[c]]
     rows: list[tuple[str, dict[int, str]]] = []
 
+    def values_of(method: str) -> dict[int, list[float]]:
+        """Per count with every draw done, ``method``'s pooled mIoU per draw."""
+        return {
+            c: [pooled_miou(cache, method, c, names, d) for d in range(draws_at[c])]
+            for c in counts
+            if complete_draws(cache, method, c, names, draws_at[c]) == draws_at[c]
+        }
+
     def row(label: str, method: str | None = None, values: dict[int, list[float]] | None = None):
         if method is not None:
-            values = {
-                c: [pooled_miou(cache, method, c, names, d) for d in range(draws_at[c])]
-                for c in counts
-                if complete_draws(cache, method, c, names, draws_at[c]) == draws_at[c]
-            }
+            values = values_of(method)
         cells = {c: f"{np.mean(v):5.1f} ±{np.std(v):4.1f}" for c, v in (values or {}).items()}
         rows.append((label, cells))
 
@@ -615,9 +621,8 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
     print(f"{'method':<36}" + "".join(f"{c:>13}" for c in counts))
     for label, values in rows:
         print(f"{label:<36}" + "".join(f"{values.get(c, '-'):>13}" for c in counts))
-    _print_lead(
-        cache, names, counts, draws_at, baselines, {"plas shipped": shipped(), "plas auto": AUTO}
-    )
+    ours = {"plas shipped": shipped(), "plas auto": values_of(AUTO)}
+    _print_lead({b: values_of(b) for b in baselines}, ours, counts)
     for label, per_count in choices.items():
         print(
             f"{label} chose, per fold: "
@@ -635,35 +640,18 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
     _print_partial_encoders(cache, tiles, folds, counts, draws_at, fixed)
 
 
-def _print_lead(cache, names, counts, draws_at, baselines, ours) -> None:
-    """Each of ``ours`` (label -> cache method, or per-count values per draw) minus the best
-    baseline at each count, paired on the same draws: the lead the targets are judged on."""
-    for label, method in ours.items():
+def _print_lead(baselines, ours, counts) -> None:
+    """Each of ``ours`` minus the best baseline at each count, paired on the same draws (every
+    argument: label -> count -> mIoU per draw): the lead the targets are judged on."""
+    for label, values in ours.items():
         cells = []
         for count in counts:
-            draws = range(draws_at[count])
-            done = [
-                b
-                for b in baselines
-                if complete_draws(cache, b, count, names, len(draws)) == len(draws)
-            ]
-            if isinstance(method, str):
-                complete = complete_draws(cache, method, count, names, len(draws)) == len(draws)
-                values = (
-                    [pooled_miou(cache, method, count, names, d) for d in draws]
-                    if complete
-                    else None
-                )
-            else:
-                values = method.get(count)
-            if not done or values is None:
+            done = {b: v[count] for b, v in baselines.items() if count in v}
+            if not done or count not in values:
                 cells.append(f"{count}: -")
                 continue
-            per_baseline = {
-                b: [pooled_miou(cache, b, count, names, d) for d in draws] for b in done
-            }
-            best = max(per_baseline, key=lambda b: np.mean(per_baseline[b]))
-            lead = np.subtract(values, per_baseline[best])
+            best = max(done, key=lambda b: np.mean(done[b]))
+            lead = np.subtract(values[count], done[best])
             cells.append(f"{count}: {np.mean(lead):+.1f} ±{np.std(lead):.1f} vs {best}")
         print(f"{label} - best baseline, paired over draws: " + "; ".join(cells))
 
