@@ -65,10 +65,13 @@ dataset:
     fractions: {train: 0.67, validation: 0.33, test: 0.0}
     seed: 0
 
-propagation:                     # Stage One; every key has the paper's default (plas/config.py)
+propagation:                     # Stage One; unset keys take plas/config.py's defaults (the paper's)
   ensemble: true
   engine:
     num_superpixels: 100
+    unlabelled_rule: auto        # each survey picks its rule on held-out points of its own and
+                                 # reports the accuracy to expect; similarity | features |
+                                 # graph | survey fixes one (faster: no choice step)
     max_steps: 50
 
 training:                        # Stage Two, DeepLabv3+
