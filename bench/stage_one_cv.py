@@ -562,12 +562,14 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
     counts = [c for c in counts if draws_at[c]]
     rows: list[tuple[str, dict[int, str]]] = []
 
-    def values_of(method: str) -> dict[int, list[float]]:
-        """Per count with every draw done, ``method``'s pooled mIoU per draw."""
+    def values_of(method: str | Mapping[int, str]) -> dict[int, list[float]]:
+        """Per count with every draw done, the pooled mIoU per draw of ``method`` (one cache
+        name, or one per count)."""
+        at = {c: method for c in counts} if isinstance(method, str) else method
         return {
-            c: [pooled_miou(cache, method, c, names, d) for d in range(draws_at[c])]
+            c: [pooled_miou(cache, at[c], c, names, d) for d in range(draws_at[c])]
             for c in counts
-            if complete_draws(cache, method, c, names, draws_at[c]) == draws_at[c]
+            if complete_draws(cache, at[c], c, names, draws_at[c]) == draws_at[c]
         }
 
     def row(label: str, method: str | None = None, values: dict[int, list[float]] | None = None):
@@ -600,12 +602,7 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
 
     def shipped(trained: str | None = None) -> dict[int, list[float]]:
         """The default rule at the density schedule's conflict factor of each count."""
-        method = {c: plas_method(conflict_scale(c), "similarity", trained) for c in counts}
-        return {
-            c: [pooled_miou(cache, method[c], c, names, d) for d in range(draws_at[c])]
-            for c in counts
-            if complete_draws(cache, method[c], c, names, draws_at[c]) == draws_at[c]
-        }
+        return values_of({c: plas_method(conflict_scale(c), "similarity", trained) for c in counts})
 
     row("plas shipped (density auto)", values=shipped())
     row("plas auto (own points)", AUTO)
