@@ -352,8 +352,10 @@ def run_trained_encoders(
     objectives: Sequence[str] = ("dense", "points"),
     factors: Sequence[float] = (1.0,),
     tune_below: int = 0,
+    only_folds: Sequence[int] = (),
 ) -> None:
-    """Per held-out fold, an encoder trained on the other folds' dense masks and one trained on
+    """Per held-out fold (``only_folds`` when given: separate processes can train folds side
+    by side, each with its own cache), an encoder trained on the other folds' dense masks and one trained on
     their points only (``ENCODER_POINTS`` per tile, draw 0), each of ``objectives``, then every
     PLAS variant of :func:`run_plas` with it on the fold at ``counts`` (the dense encoder at
     ``dense_counts`` when given), its survey classifiers fitted on every tile's points on the
@@ -362,7 +364,7 @@ def run_trained_encoders(
     from plas.encoder.data import EncoderSample
     from plas.encoder.train import fit_encoder
 
-    for fold in sorted(set(folds.values())):
+    for fold in sorted(set(folds.values()) & set(only_folds or folds.values())):
         train = [t for t in tiles if folds[t.photo] != fold]
         test = [t for t in tiles if folds[t.photo] == fold]
         for labels in objectives:
@@ -909,6 +911,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--encoders-only", action="store_true", help="only train and score the encoders"
     )
+    parser.add_argument(
+        "--encoder-folds",
+        default="",
+        help="the held-out folds whose encoders to train (default: all)",
+    )
     return parser.parse_args(argv)
 
 
@@ -948,7 +955,7 @@ def main(argv: list[str] | None = None) -> int:
         dense_counts = [int(c) for c in args.dense_encoders.split(",") if c]
         run_trained_encoders(tiles, folds, encoder_counts, args.draws, cache, num_classes, log,
                              _encoder_overrides(args), dense_counts, objectives, factors,
-                             args.tune_below)  # fmt: skip
+                             args.tune_below, [int(f) for f in args.encoder_folds.split(",") if f])  # fmt: skip
         return 0
     if args.auto:
         for count in [] if args.table_only else counts:  # a stopped run has whole counts
