@@ -747,15 +747,22 @@ def split_points(points: Points, split: int) -> tuple[Points, Points]:
 
 
 def moorea_table(
-    images: Sequence[PointImage], num_classes: int, splits: int, methods, max_side: int
+    images: Sequence[PointImage],
+    num_classes: int,
+    splits: int,
+    methods,
+    max_side: int,
+    survey_features: str = "engine",
 ) -> None:
-    """Held-out point accuracy and mean class recall per method, averaged over splits."""
+    """Held-out point accuracy and mean class recall per method, averaged over splits; auto's
+    ``survey`` candidate reads ``survey_features``."""
     engine = PropagationConfig().engine
     encoder = build_encoder(engine)
     registry = MethodRegistry(encoder=encoder)
     print(
         f"Moorea CoralNet export, {len(images)} images at {max_side} px, {splits} splits; "
-        "scored at the held-out half of each image's points"
+        f"scored at the held-out half of each image's points; auto's survey rule reads "
+        f"{survey_features} features"
     )
     print(f"{'method':<36}{'accuracy':>16}{'class recall':>16}")
     for method in methods:
@@ -765,7 +772,7 @@ def moorea_table(
             classifier, chosen = None, None
             if method == AUTO:
                 chosen, classifier, note = _moorea_auto(
-                    images, [given for given, _ in halves], num_classes, encoder
+                    images, [given for given, _ in halves], num_classes, encoder, survey_features
                 )
                 notes.append(note)
             if method in ("plas survey", "plas survey imagenet"):
@@ -802,11 +809,14 @@ def moorea_table(
             )
 
 
-def _moorea_auto(images, given, num_classes, encoder):
+def _moorea_auto(images, given, num_classes, encoder, survey_features):
     """``unlabelled_rule: auto`` on the given halves (the survey's points; the held-out halves
     are never seen): the chosen configuration, its classifier (the ``survey`` rule), and a line
     with the choice, its estimate at the given density and its cost."""
     base = PropagationConfig()
+    base = base.model_copy(
+        update={"engine": base.engine.model_copy(update={"survey_features": survey_features})}
+    )
     config = base.model_copy(
         update={"engine": base.engine.model_copy(update={"unlabelled_rule": "auto"})}
     )
@@ -823,7 +833,9 @@ def _moorea_auto(images, given, num_classes, encoder):
     classifier = None
     if choice.chosen.rule == "survey":
         rows, labels = point_features([item.image for item in images], given, base.engine, encoder)
-        classifier = fit_survey_classifier(rows, labels, num_classes)
+        classifier = fit_survey_classifier(
+            rows, labels, num_classes, survey_regularisation(base.engine)
+        )
     estimate = choice.estimate
     note = (
         f"chose {choice.chosen.rule} f={choice.chosen.conflict_factor:g} in {choice.seconds:.0f} s "
@@ -873,6 +885,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--moorea", action="store_true", help="the Moorea held-out point table only"
     )
     parser.add_argument("--splits", type=int, default=2, help="--moorea: random halvings")
+    parser.add_argument(
+        "--survey-features",
+        choices=["engine", "imagenet"],
+        default="engine",
+        help="--moorea: what auto's survey candidate reads (EngineConfig.survey_features)",
+    )
     parser.add_argument(
         "--moorea-methods", default="",
         help="--moorea: the PLAS rows after the baselines, e.g. 'plas-ensemble,plas survey' "
@@ -939,7 +957,7 @@ def main(argv: list[str] | None = None) -> int:
             methods = [*baselines, *args.moorea_methods.split(",")]
         if args.auto:
             methods = ["nearest", "plas-ensemble", AUTO]
-        moorea_table(images, num_classes, args.splits, methods, args.max_side)
+        moorea_table(images, num_classes, args.splits, methods, args.max_side, args.survey_features)
         return 0
     counts = [int(c) for c in args.points.split(",")]
     factors = [float(f) for f in args.factors.split(",")]
