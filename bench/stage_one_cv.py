@@ -347,7 +347,7 @@ def run_trained_encoders(
     cache: Cache,
     num_classes: int,
     log: Callable[[str], None],
-    overrides: Mapping[str, float | str] | None = None,
+    overrides: Mapping[str, float] | None = None,
     dense_counts: Sequence[int] | None = None,
     objectives: Sequence[str] = ("dense", "points"),
     factors: Sequence[float] = (1.0,),
@@ -387,13 +387,12 @@ def run_trained_encoders(
             )  # fmt: skip
 
 
-def _encoder_overrides(args: argparse.Namespace) -> dict[str, float | str]:
+def _encoder_overrides(args: argparse.Namespace) -> dict[str, float]:
     """The EncoderTrainConfig fields the command line set (the others keep their defaults)."""
     given = {
         "iterations": args.encoder_iterations,
         "learning_rate": args.encoder_learning_rate,
         "crop_size": args.encoder_crop_size,
-        "held_out_unit": args.encoder_held_out_unit,
     }
     return {name: value for name, value in given.items() if value is not None}
 
@@ -910,11 +909,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="default: EncoderTrainConfig's; the cache does not key on the --encoder-* settings, so "
         "give each its own --cache",
     )  # fmt: skip
-    parser.add_argument(
-        "--encoder-held-out-unit",
-        choices=["point", "cell"],
-        help="the points objective's split (default: EncoderTrainConfig's)",
-    )
     parser.add_argument("--skip-plas", action="store_true", help="baselines only")
     parser.add_argument(
         "--auto", action="store_true",

@@ -381,11 +381,6 @@ class EncoderTrainConfig(Strict):
         description="points only: share of a crop's points held out; "
         "floor(1 / share) disjoint parts are held out in turn (0.5: each half from the other)",
     )
-    held_out_unit: Literal["point", "cell"] = Field(
-        "point",
-        description="points only: hold out single points, or every point of whole superpixel-grid "
-        "cells, so a held-out point's label must come from neighbouring superpixels",
-    )
     monitor_crops: int = Field(
         16, ge=1, description="fixed crops whose loss is reported before and after training"
     )

@@ -166,27 +166,6 @@ def test_point_crops_split_input_from_held_out_afresh_each_iteration() -> None:
     assert torch.equal(whole.target, whole.source)
 
 
-def test_cell_split_holds_out_every_point_of_whole_grid_cells() -> None:
-    rng = np.random.default_rng(1)
-    rows, cols = rng.integers(0, 40, 300), rng.integers(0, 60, 300)
-    sample = EncoderSample(np.zeros((40, 60, 3), np.uint8), Points(rows, cols, rows % 3))
-    cells = grid_for(32, 32, 16)  # 4 x 4 cells of 8 px
-    batch = draw_batch([sample], 32, 3, 0.5, seed=5, iteration=1, held_out_cells=cells)
-    cell_of = cells.cell_of_pixels()
-    labelled = batch.classes != IGNORE
-    for source, target in zip(batch.source, batch.target):
-        assert not (source & target).any() and ((source | target) == labelled).all()
-        for crop in range(3):
-            held = set(cell_of[target[crop]].tolist())
-            fed = set(cell_of[source[crop]].tolist())
-            assert held and fed and not held & fed  # a cell is wholly in or wholly out
-            assert abs(len(held) - len(fed)) <= 1  # half the cells holding points each
-    by_point = draw_batch([sample], 32, 3, 0.5, seed=5, iteration=1)
-    point_cells = [set(cell_of[by_point.target[0, c]].tolist()) for c in range(3)]
-    fed_cells = [set(cell_of[by_point.source[0, c]].tolist()) for c in range(3)]
-    assert any(h & f for h, f in zip(point_cells, fed_cells))  # single points share cells
-
-
 def test_nearest_labelled_superpixel_gives_unlabelled_ones_a_class() -> None:
     labels = np.array([0, IGNORE, 1, IGNORE], np.uint8)
     centres = np.array([[0.0, 0.0], [0.2, 0.0], [5.0, 0.0], [4.0, 0.5]])

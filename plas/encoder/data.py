@@ -5,10 +5,6 @@ an uninterrupted one would have drawn, and so does the held-out split of the poi
 split into several disjoint held-out parts at once (two halves at the default 0.5), each
 predicted from all the other points: the encoder pass is the expensive part and is shared, so
 every point is scored each iteration for the price of one split.
-
-The split can hold out whole superpixel-grid cells instead of single points (``held_out_cells``):
-at 10-25 points per image most superpixels hold no point, so the label a held-out point needs
-must come from its neighbours, which is what the engine's unlabelled superpixels face.
 """
 
 from __future__ import annotations
@@ -21,7 +17,6 @@ import numpy as np
 import torch
 
 from plas.cache_keys import stable_hash
-from plas.engine.grid import Grid
 from plas.labels import IGNORE
 from plas.labels.points import Points
 from plas.segment.data import rescale_image, rescale_mask, scaled_size
@@ -123,10 +118,8 @@ def draw_batch(
     held_out_fraction: float,
     seed: int,
     iteration: int,
-    held_out_cells: Grid | None = None,
 ) -> CropBatch:
-    """``batch_size`` random ``side``-square crops for ``iteration`` (see the module doc);
-    with ``held_out_cells`` (the crop's superpixel grid) points are held out by whole cell."""
+    """``batch_size`` random ``side``-square crops for ``iteration`` (see the module doc)."""
     rng = np.random.default_rng([seed, iteration])
     parts = held_out_parts(held_out_fraction)
     images, classes, sources, targets = [], [], [], []
@@ -137,7 +130,7 @@ def draw_batch(
         images.append(sample.image[top : top + side, left : left + side])
         if isinstance(sample.labels, Points):
             crop, source, target = _point_crop(
-                sample.labels, top, left, side, held_out_fraction, parts, rng, held_out_cells
+                sample.labels, top, left, side, held_out_fraction, parts, rng
             )
         else:
             crop = sample.labels[top : top + side, left : left + side].reshape(-1)
@@ -161,30 +154,23 @@ def _point_crop(
     fraction: float,
     parts: int,
     rng: np.random.Generator,
-    cells: Grid | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Flat label map of the points inside the crop (one point per pixel), and a fresh split:
-    the shuffled units (points, or the grid ``cells`` holding points) cut into ``parts``
-    held-out parts of ``fraction`` of them, each part's input being every other point (so at
-    0.5 both halves are predicted from each other). A crop with a single unit only feeds it
-    in. Input and held-out masks are [parts, S * S]."""
+    the shuffled points cut into ``parts`` held-out parts of ``fraction`` of them, each part's
+    input being every other point (so at 0.5 both halves are predicted from each other). A
+    crop with a single point only feeds it in. Input and held-out masks are [parts, S * S]."""
     rows, cols = points.rows - top, points.cols - left
     inside = (rows >= 0) & (rows < side) & (cols >= 0) & (cols < side)
     pixels, first = np.unique(rows[inside] * side + cols[inside], return_index=True)
     labels = np.full(side * side, IGNORE, np.uint8)
     labels[pixels] = points.classes[inside][first]
-    if cells is None:
-        unit_of_pixel = np.arange(len(pixels))
-    else:
-        cell = cells.cell_of_pixels().numpy()[pixels]
-        unit_of_pixel = np.unique(cell, return_inverse=True)[1]
-    count = int(unit_of_pixel.max()) + 1 if len(pixels) else 0
+    count = len(pixels)
     held = min(max(round(fraction * count), 1), count - 1) if count >= 2 else 0
-    order = rng.permutation(count)
+    order = pixels[rng.permutation(count)]
     target = np.zeros((parts, side * side), bool)
     source = np.zeros((parts, side * side), bool)
     for part in range(parts):
-        chosen = pixels[np.isin(unit_of_pixel, order[part * held : (part + 1) * held])]
+        chosen = order[part * held : (part + 1) * held]
         if len(chosen) == 0:
             break
         target[part, chosen] = True

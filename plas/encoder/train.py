@@ -173,22 +173,20 @@ def fit_encoder(
         progress(f"resuming {checkpoint} after iteration {len(history)}")
     resumed_from = len(history)
 
-    grid = grid_for(side, side, config.num_superpixels)
-    losses = _Objective(encoder, grid, config, propagation, device)
-    held_out_cells = grid if config.held_out_unit == "cell" else None
-
-    def batch_of(crops: int, iteration: int) -> CropBatch:
-        return draw_batch(
-            prepared, side, crops, config.held_out_fraction, config.seed, iteration, held_out_cells
-        )
-
+    losses = _Objective(
+        encoder, grid_for(side, side, config.num_superpixels), config, propagation, device
+    )
     # Fixed crops (iteration 0's draw; training draws from 1 on) scored before and after: the
     # per-iteration loss of a few random crops is too noisy to show progress.
-    monitor = batch_of(config.monitor_crops, 0)
+    monitor = draw_batch(
+        prepared, side, config.monitor_crops, config.held_out_fraction, config.seed, 0
+    )
     initial = initial if initial is not None else _monitor_loss(losses, monitor, config.batch_size)
     for iteration in range(resumed_from + 1, config.iterations + 1):
         started = time.perf_counter()
-        batch = batch_of(config.batch_size, iteration)
+        batch = draw_batch(
+            prepared, side, config.batch_size, config.held_out_fraction, config.seed, iteration
+        )
         loss, label, compact = losses(batch)
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
