@@ -409,14 +409,16 @@ def run_auto(
     num_classes: int,
     log: Callable[[str], None],
     max_images: int,
+    survey_features: str = "engine",
 ) -> None:
     """``unlabelled_rule: auto`` with each fold as a survey: it chooses on held-out points of its
-    own tiles' drawn points (never a dense mask), then propagates every tile with its choice.
+    own tiles' drawn points (never a dense mask), then propagates every tile with its choice
+    (its ``survey`` candidate reading ``survey_features``).
     Beside each fold's masks the cache keeps the choice's estimate (``AUTO estimate``, keyed
     ``fold<k>|draw``: estimated accuracy and class recall, the fair held-out accuracy it came
     from, seconds, the chosen rule's index in ``RULES`` and factor, the estimate's standard
     error, and the chosen setting's own held-out accuracy)."""
-    base = PropagationConfig()
+    base = _with_survey_features(survey_features)
     config = base.model_copy(
         update={
             "engine": base.engine.model_copy(update={"unlabelled_rule": "auto"}),
@@ -445,12 +447,9 @@ def run_auto(
                     classifier_points=classifier_points,
                 )  # fmt: skip
                 chosen = choice.chosen.apply(base)
-                classifier = None
-                if choice.chosen.rule == "survey":
-                    rows, labels = point_features(
-                        [t.image for t in survey], points, base.engine, encoder
-                    )
-                    classifier = fit_survey_classifier(rows, labels, num_classes)
+                classifier = _chosen_classifier(
+                    choice, [t.image for t in survey], points, base, encoder, num_classes
+                )
                 for tile, tile_points in zip(survey, points, strict=True):
                     mask = propagate(
                         tile.image, tile_points, chosen, encoder=encoder,
@@ -472,6 +471,23 @@ def run_auto(
                     f"auto @ {count} draw {draw} fold {fold}: {choice.chosen.rule} "
                     f"f={choice.chosen.conflict_factor:g}, choice {choice.seconds:.0f} s"
                 )
+
+
+def _with_survey_features(survey_features: str) -> PropagationConfig:
+    """The library's configuration with the ``survey`` rule's classifier reading
+    ``survey_features``."""
+    base = PropagationConfig()
+    engine = base.engine.model_copy(update={"survey_features": survey_features})
+    return base.model_copy(update={"engine": engine})
+
+
+def _chosen_classifier(choice, images, points, base, encoder, num_classes):
+    """The survey classifier on every image's points when auto chose the ``survey`` rule (with
+    the regularisation of its features), else None."""
+    if choice.chosen.rule != "survey":
+        return None
+    rows, labels = point_features(images, points, base.engine, encoder)
+    return fit_survey_classifier(rows, labels, num_classes, survey_regularisation(base.engine))
 
 
 def print_auto(cache: Cache, tiles: Sequence[Tile], folds: dict[str, int], counts, draws) -> None:
@@ -812,10 +828,7 @@ def _moorea_auto(images, given, num_classes, encoder, survey_features):
     """``unlabelled_rule: auto`` on the given halves (the survey's points; the held-out halves
     are never seen): the chosen configuration, its classifier (the ``survey`` rule), and a line
     with the choice, its estimate at the given density and its cost."""
-    base = PropagationConfig()
-    base = base.model_copy(
-        update={"engine": base.engine.model_copy(update={"survey_features": survey_features})}
-    )
+    base = _with_survey_features(survey_features)
     config = base.model_copy(
         update={"engine": base.engine.model_copy(update={"unlabelled_rule": "auto"})}
     )
@@ -829,12 +842,9 @@ def _moorea_auto(images, given, num_classes, encoder, survey_features):
             [images[i].image for i in others], [given[i] for i in others], base.engine, encoder
         ),
     )  # fmt: skip
-    classifier = None
-    if choice.chosen.rule == "survey":
-        rows, labels = point_features([item.image for item in images], given, base.engine, encoder)
-        classifier = fit_survey_classifier(
-            rows, labels, num_classes, survey_regularisation(base.engine)
-        )
+    classifier = _chosen_classifier(
+        choice, [item.image for item in images], given, base, encoder, num_classes
+    )
     estimate = choice.estimate
     note = (
         f"chose {choice.chosen.rule} f={choice.chosen.conflict_factor:g} in {choice.seconds:.0f} s "
@@ -888,7 +898,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--survey-features",
         choices=["engine", "imagenet"],
         default="engine",
-        help="--moorea: what auto's survey candidate reads (EngineConfig.survey_features)",
+        help="--auto: what auto's survey candidate reads (EngineConfig.survey_features)",
     )
     parser.add_argument(
         "--moorea-methods", default="",
@@ -977,7 +987,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.auto:
         for count in [] if args.table_only else counts:  # a stopped run has whole counts
-            run_auto(tiles, folds, [count], args.draws, cache, num_classes, log, args.auto_images)
+            run_auto(
+                tiles, folds, [count], args.draws, cache, num_classes, log, args.auto_images,
+                args.survey_features,
+            )  # fmt: skip
             run_plas(tiles, [count], args.draws, [1.0], cache, num_classes, log, args.tune_below)
             run_baselines(tiles, [count], args.draws, ["nearest"], cache, num_classes, log)
         print_table(cache, tiles, folds, counts, args.draws, [1.0], ["nearest"])
