@@ -72,6 +72,9 @@ propagation:                     # Stage One; unset keys take plas/config.py's d
     unlabelled_rule: auto        # each survey picks its rule on held-out points of its own and
                                  # reports the accuracy to expect; similarity | features |
                                  # graph | survey fixes one (faster: no choice step)
+    survey_features: imagenet    # what the survey rule's classifier (one of auto's candidates)
+                                 # reads: ImageNet EfficientNet-Lite0 features; engine = the
+                                 # engine's own (no ImageNet pass per photo)
     max_steps: 50
 
 training:                        # Stage Two, DeepLabv3+
