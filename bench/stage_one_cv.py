@@ -355,11 +355,11 @@ def run_trained_encoders(
     only_folds: Sequence[int] = (),
 ) -> None:
     """Per held-out fold (``only_folds`` when given: separate processes can train folds side
-    by side, each with its own cache), an encoder trained on the other folds' dense masks and one trained on
-    their points only (``ENCODER_POINTS`` per tile, draw 0), each of ``objectives``, then every
-    PLAS variant of :func:`run_plas` with it on the fold at ``counts`` (the dense encoder at
-    ``dense_counts`` when given), its survey classifiers fitted on every tile's points on the
-    trained features. A trained encoder is cached by its card, so a rerun only scores."""
+    by side, each with its own cache), an encoder trained on the other folds' dense masks and
+    one trained on their points only (``ENCODER_POINTS`` per tile, draw 0), each of
+    ``objectives``, then every PLAS variant of :func:`run_plas` with it on the fold at
+    ``counts`` (the dense encoder at ``dense_counts`` when given), its survey classifiers fitted
+    on every tile's points on the trained features. A trained encoder is cached by its card, so a rerun only scores."""
     from plas.config import EncoderTrainConfig
     from plas.encoder.data import EncoderSample
     from plas.encoder.train import fit_encoder
@@ -898,7 +898,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--survey-features",
         choices=["engine", "imagenet"],
         default="engine",
-        help="--auto: what auto's survey candidate reads (EngineConfig.survey_features)",
+        help="what auto's survey candidate reads, in --auto and --moorea "
+        "(EngineConfig.survey_features)",
     )
     parser.add_argument(
         "--moorea-methods", default="",
