@@ -540,9 +540,9 @@ def cross_validated(
     folds: dict[str, int],
     draws: int,
 ) -> tuple[list[float], list[str]]:
-    """mIoU per draw when each held-out fold uses the candidate best on the other folds."""
+    """mIoU per draw when each held-out fold uses the candidate best on the other folds; none
+    when no fold has tiles on both sides (a smoke test's few tiles)."""
     chosen = []
-    per_draw = [np.zeros(0)] * draws
     matrices = [None] * draws
     for fold in sorted(set(folds.values())):
         train = [t.name for t in tiles if folds[t.photo] != fold]
@@ -558,8 +558,9 @@ def cross_validated(
         for d in range(draws):
             fold_matrix = sum(table[f"{tile}|{d}"] for tile in test)
             matrices[d] = fold_matrix if matrices[d] is None else matrices[d] + fold_matrix
-    per_draw = [100 * scores(m).miou for m in matrices]
-    return per_draw, chosen
+    if not chosen:
+        return [], chosen
+    return [100 * scores(m).miou for m in matrices], chosen
 
 
 def complete_draws(cache: Cache, method: str, count: int, names: Sequence[str], draws: int) -> int:
@@ -613,9 +614,11 @@ def print_table(cache, tiles, folds, counts, draws, factors, baselines) -> None:
                 plas_method(f, r) for f, r in itertools.product(factors, rules)
                 if complete_draws(cache, plas_method(f, r), count, names, draws_at[count]) == draws_at[count]
             ]  # fmt: skip
-            values[count], choices[label][count] = cross_validated(
+            per_draw, choices[label][count] = cross_validated(
                 cache, candidates, count, tiles, folds, draws_at[count]
             )
+            if per_draw:
+                values[count] = per_draw
         row(label, values=values)
 
     def shipped(trained: str | None = None) -> dict[int, list[float]]:
