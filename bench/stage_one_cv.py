@@ -359,7 +359,8 @@ def run_trained_encoders(
     one trained on their points only (``ENCODER_POINTS`` per tile, draw 0), each of
     ``objectives``, then every PLAS variant of :func:`run_plas` with it on the fold at
     ``counts`` (the dense encoder at ``dense_counts`` when given), its survey classifiers fitted
-    on every tile's points on the trained features. A trained encoder is cached by its card, so a rerun only scores."""
+    on every tile's points on the trained features. A trained encoder is cached by its card, so
+    a rerun only scores."""
     from plas.config import EncoderTrainConfig
     from plas.encoder.data import EncoderSample
     from plas.encoder.train import fit_encoder
@@ -481,13 +482,18 @@ def _with_survey_features(survey_features: str) -> PropagationConfig:
     return base.model_copy(update={"engine": engine})
 
 
+def _survey_classifier(images, points, engine, encoder, num_classes):
+    """The ``survey`` rule's classifier on every image's points, reading ``engine``'s survey
+    features with their regularisation."""
+    rows, labels = point_features(images, points, engine, encoder)
+    return fit_survey_classifier(rows, labels, num_classes, survey_regularisation(engine))
+
+
 def _chosen_classifier(choice, images, points, base, encoder, num_classes):
-    """The survey classifier on every image's points when auto chose the ``survey`` rule (with
-    the regularisation of its features), else None."""
+    """:func:`_survey_classifier` when auto chose the ``survey`` rule, else None."""
     if choice.chosen.rule != "survey":
         return None
-    rows, labels = point_features(images, points, base.engine, encoder)
-    return fit_survey_classifier(rows, labels, num_classes, survey_regularisation(base.engine))
+    return _survey_classifier(images, points, base.engine, encoder, num_classes)
 
 
 def print_auto(cache: Cache, tiles: Sequence[Tile], folds: dict[str, int], counts, draws) -> None:
@@ -794,13 +800,10 @@ def moorea_table(
                 )
                 notes.append(note)
             if method in ("plas survey", "plas survey imagenet"):
-                survey_engine = engine.model_copy(update=MOOREA_ENGINE[method])
-                rows, labels = point_features(
-                    [item.image for item in images], [p for p, _ in halves], survey_engine, encoder
-                )
-                classifier = fit_survey_classifier(
-                    rows, labels, num_classes, survey_regularisation(survey_engine)
-                )
+                classifier = _survey_classifier(
+                    [item.image for item in images], [p for p, _ in halves],
+                    engine.model_copy(update=MOOREA_ENGINE[method]), encoder, num_classes,
+                )  # fmt: skip
             matrix = np.zeros((num_classes, num_classes + 1), np.int64)
             for item, (given, held_out) in zip(images, halves, strict=True):
                 if chosen is None:
